@@ -110,15 +110,21 @@ class AgentFrame:
         return np.asarray(local, np.float64) @ self.rotation.T + self.center
 
     def to_pixels(self, xy: np.ndarray) -> np.ndarray:
-        """World (..., 2) -> float pixel coordinates (column, row)."""
-        g = self.geometry
-        return self.to_local(xy) * g.pixels_per_metre + np.asarray(g.target_pixel)
+        """World (..., 2) -> float64 pixel coordinates (column, row); integers are pixel centres."""
+        return _apply_affine(xy, self.pixel_affine)
+
+    @cached_property
+    def pixel_affine(self) -> np.ndarray:
+        """The (2, 3) affine map world -> pixels (OpenCV's layout)."""
+        return self._affine(1.0)
 
     @cached_property
     def fixed_affine(self) -> np.ndarray:
-        """The (2, 3) affine map world -> fixed-point pixels (OpenCV's layout)."""
+        """The (2, 3) affine map world -> fixed-point pixels (``subpixel_bits`` fraction bits)."""
+        return self._affine(float(1 << self.geometry.subpixel_bits))
+
+    def _affine(self, scale: float) -> np.ndarray:
         g = self.geometry
-        scale = float(1 << g.subpixel_bits)
         rot = self.rotation * (g.pixels_per_metre * scale)
         offset = np.asarray(g.target_pixel) * scale - self.center @ rot
         return np.hstack([rot.T, offset[:, None]])
@@ -129,11 +135,7 @@ class AgentFrame:
         Truncates towards zero, as the reference renderer's ``astype(int)`` does.
         Pass float64 arrays to avoid a conversion on every call.
         """
-        xy = np.ascontiguousarray(xy, dtype=np.float64)
-        if xy.size == 0:
-            return np.zeros(xy.shape, np.int32)
-        moved = cv2.transform(xy.reshape(-1, 1, 2), self.fixed_affine)
-        return moved.reshape(xy.shape).astype(np.int32)
+        return _apply_affine(xy, self.fixed_affine).astype(np.int32)
 
     def pixel_bounds_fixed(self, margin_px: float = 1.0) -> tuple[int, int, int, int]:
         """(xmin, ymin, xmax, ymax) of the image in fixed-point units, with a margin."""
@@ -141,3 +143,12 @@ class AgentFrame:
         scale = 1 << g.subpixel_bits
         m = margin_px * scale
         return (-m, -m, g.width * scale + m, g.height * scale + m)
+
+
+def _apply_affine(xy: np.ndarray, affine: np.ndarray) -> np.ndarray:
+    """Points (..., 2) through a (2, 3) affine map, float64 (OpenCV's ``transform``: one
+    pass over the points, faster than a numpy product for the thousands a layer moves)."""
+    xy = np.ascontiguousarray(xy, dtype=np.float64)
+    if xy.size == 0:
+        return np.zeros(xy.shape, np.float64)
+    return cv2.transform(xy.reshape(-1, 1, 2), affine).reshape(xy.shape)

@@ -95,8 +95,8 @@ PRESETS: dict[str, RasterSpec] = {
         geometry=MOTIONCNN_GEOMETRY,
         layers=(
             LayerSpec("roadmap", {"style": "semantic"}),
-            LayerSpec("target_history", {"box_size": "step", "min_id": None}),
-            LayerSpec("other_agents", {"box_size": "step", "min_id": None}),
+            LayerSpec("target_history", {"box_size": "step", "min_id": None, "fill": "coverage"}),
+            LayerSpec("other_agents", {"box_size": "step", "min_id": None, "fill": "coverage"}),
         ),
     ),
     "motioncnn-reference": RasterSpec(
@@ -104,8 +104,8 @@ PRESETS: dict[str, RasterSpec] = {
         geometry=MOTIONCNN_GEOMETRY,
         layers=(
             LayerSpec("roadmap", {"style": "reference"}),
-            LayerSpec("target_history", {"box_size": "current", "min_id": 1}),
-            LayerSpec("other_agents", {"box_size": "current", "min_id": 1}),
+            LayerSpec("target_history", {"box_size": "current", "min_id": 1, "fill": "opencv"}),
+            LayerSpec("other_agents", {"box_size": "current", "min_id": 1, "fill": "opencv"}),
         ),
     ),
 }

@@ -7,6 +7,7 @@ import math
 import cv2
 import numpy as np
 import pytest
+import shapely
 from scenes import agents, lights, roadgraph, scene
 
 from rasterkit.frame import AgentFrame, Geometry
@@ -25,6 +26,25 @@ def _render(layer, sc, target=0):
     out[:] = np.asarray(layer.background, np.uint8)[:, None, None]
     layer.render(layer.prepare(sc), frame, out)
     return out
+
+
+def coverage_mask(corners_px, shape):
+    """Pixels whose square [i - 0.5, i + 0.5] x [j - 0.5, j + 0.5] meets the polygon
+    ``corners_px`` (k, 2), decided by shapely one square at a time: the independent
+    statement of the ``coverage`` fill rule."""
+    mask = np.zeros(shape, bool)
+    poly = shapely.Polygon(corners_px)
+    x0, y0 = np.floor(corners_px.min(axis=0) - 1).astype(int)
+    x1, y1 = np.ceil(corners_px.max(axis=0) + 1).astype(int)
+    cols, rows = np.meshgrid(
+        np.arange(max(x0, 0), min(x1, shape[1] - 1) + 1),
+        np.arange(max(y0, 0), min(y1, shape[0] - 1) + 1),
+    )
+    cols, rows = cols.ravel(), rows.ravel()
+    squares = shapely.box(cols - 0.5, rows - 0.5, cols + 0.5, rows + 0.5)
+    hit = shapely.intersects(poly, squares)
+    mask[rows[hit], cols[hit]] = True
+    return mask
 
 
 def _centroid(mask):
@@ -98,14 +118,15 @@ def test_other_agents_positions_and_history_order():
     assert not (_render(TargetHistoryLayer(), scene(a))[:, :, 100:] > 0).any()
 
 
-def test_overlapping_boxes_fill_as_a_union_without_holes():
+@pytest.mark.parametrize("fill", ["coverage", "opencv"])
+def test_overlapping_boxes_fill_as_a_union_without_holes(fill):
     # Two boxes crossing each other: a single even-odd fill would leave the overlap empty.
     a = agents(
         [(0.0, 0.0), (30.0, 0.0), (30.0, 0.0)],
         heading=[0.0, 0.3, 1.2],
         size=[(4, 2), (10, 3), (10, 3)],
     )
-    out = _render(OtherAgentsLayer(), scene(a))
+    out = _render(OtherAgentsLayer(fill=fill), scene(a))
     centre = (round(56 + 30 * PPM), 112)
     assert out[10, centre[1], centre[0]] == 255
     f = AgentFrame.for_agent(scene(a), 0, G)
@@ -113,11 +134,16 @@ def test_overlapping_boxes_fill_as_a_union_without_holes():
     for k in (1, 2):
         c, s = math.cos(a.heading[k, 0]), math.sin(a.heading[k, 0])
         hl, hw = a.length[k, 0] / 2, a.width[k, 0] / 2
-        corners = [
-            (30 + c * x - s * y, s * x + c * y)
-            for x, y in ((-hl, -hw), (hl, -hw), (hl, hw), (-hl, hw))
-        ]
-        cv2.fillPoly(expected, [f.to_fixed(np.array(corners))], 255, cv2.LINE_8, 9)
+        corners = np.array(
+            [
+                (30 + c * x - s * y, s * x + c * y)
+                for x, y in ((-hl, -hw), (hl, -hw), (hl, hw), (-hl, hw))
+            ]
+        )
+        if fill == "opencv":
+            cv2.fillPoly(expected, [f.to_fixed(corners)], 255, cv2.LINE_8, 9)
+        else:
+            expected[coverage_mask(f.to_pixels(corners), expected.shape)] = 255
     np.testing.assert_array_equal(out[10], expected)
 
 
@@ -216,8 +242,9 @@ def test_layer_parameters_are_validated():
     assert len(OtherAgentsLayer(n_steps=5).channel_names) == 5
 
 
-def _naive_agent_masks(sc, target, box_size, min_id, others, prepared_corners):
-    """Box masks drawn one box at a time, straight from the scene (the obvious slow way).
+def _naive_agent_masks(sc, target, box_size, min_id, fill, others, prepared_corners):
+    """Box masks drawn one box at a time, straight from the scene (the obvious slow way):
+    OpenCV for the ``opencv`` fill, shapely's square-meets-box test for ``coverage``.
 
     Corners are computed here and checked against the layer's to 1 µm; the layer's own
     are drawn, so that float rounding in the last 1/512 px cannot flip a pixel.
@@ -239,12 +266,19 @@ def _naive_agent_masks(sc, target, box_size, min_id, others, prepared_corners):
             box = [(-hl, -hw), (hl, -hw), (hl, hw), (-hl, hw)]
             corners = np.array([(x + c * u - s * v, y + s * u + c * v) for u, v in box])
             np.testing.assert_allclose(prepared_corners[k, t], corners, atol=1e-6)
-            cv2.fillPoly(out[t], [frame.to_fixed(prepared_corners[k, t])], 255, cv2.LINE_8, 9)
+            if fill == "opencv":
+                fixed = frame.to_fixed(prepared_corners[k, t])
+                cv2.fillPoly(out[t], [fixed], 255, cv2.LINE_8, 9)
+            else:
+                out[t][coverage_mask(frame.to_pixels(prepared_corners[k, t]), (224, 224))] = 255
     return out
 
 
-@pytest.mark.parametrize("box_size,min_id", [("step", None), ("current", 1)])
-def test_fast_agent_layers_equal_naive_drawing(box_size, min_id):
+@pytest.mark.parametrize(
+    "box_size,min_id,fill",
+    [("step", None, "coverage"), ("step", None, "opencv"), ("current", 1, "opencv")],
+)
+def test_fast_agent_layers_equal_naive_drawing(box_size, min_id, fill):
     from rasterkit.womd import make_features
     from rasterkit.womd.parse import scene_from_features
 
@@ -253,9 +287,10 @@ def test_fast_agent_layers_equal_naive_drawing(box_size, min_id):
     sc.agents.xy[:5, :11] = sc.agents.xy[:5, 10:11]
     sc.agents.heading[:5, :11] = sc.agents.heading[:5, 10:11]
     sc.agents.xy[5, :11] = sc.agents.xy[6, :11] + 0.5
-    params = {"box_size": box_size, "min_id": min_id}
+    params = {"box_size": box_size, "min_id": min_id, "fill": fill}
     prepared = OtherAgentsLayer(**params).prepare(sc)
-    assert prepared.static.sum() >= 3 and prepared.groups.any()  # both fast paths run
+    if fill == "opencv":
+        assert prepared.static.sum() >= 3 and prepared.groups.any()  # both fast paths run
     for target in np.flatnonzero(sc.agents.valid[:, CURRENT])[:6]:
         for layer, others in (
             (OtherAgentsLayer(**params), True),
@@ -263,8 +298,63 @@ def test_fast_agent_layers_equal_naive_drawing(box_size, min_id):
         ):
             got = _render(layer, sc, int(target))
             corners = layer.prepare(sc).corners
-            want = _naive_agent_masks(sc, int(target), box_size, min_id, others, corners)
+            want = _naive_agent_masks(sc, int(target), box_size, min_id, fill, others, corners)
             np.testing.assert_array_equal(got, want, err_msg=f"{layer.name} target {target}")
+
+
+def _random_boxes(rng, n, scale):
+    """n random rectangles (n, 4, 2) in pixel coordinates, corners in either cyclic order."""
+    centre = rng.uniform(-10, 50, (n, 2))
+    half = rng.uniform(0.05, 1, (n, 2)) * scale
+    yaw = rng.uniform(-np.pi, np.pi, n)
+    unit = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], float)
+    local = unit[None] * half[:, None]
+    c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+    boxes = np.stack(
+        [local[..., 0] * c - local[..., 1] * s, local[..., 0] * s + local[..., 1] * c], -1
+    )
+    boxes += centre[:, None]
+    flip = rng.random(n) < 0.5
+    boxes[flip] = boxes[flip, ::-1]
+    return boxes
+
+
+@pytest.mark.parametrize(
+    "scale", [0.3, 3.0, 30.0]
+)  # below a pixel, car-sized, larger than the image
+def test_fill_parallelograms_sets_exactly_the_pixels_each_box_touches(scale):
+    from rasterkit.layers.draw import fill_parallelograms
+
+    rng = np.random.default_rng(int(scale * 10))
+    boxes = _random_boxes(rng, 60, scale)
+    boxes[0] = [[3.2, 5.1], [9.7, 5.1], [9.7, 7.4], [3.2, 7.4]]  # axis-aligned
+    channel = rng.integers(0, 3, len(boxes))
+    got = np.zeros((3, 37, 41), np.uint8)
+    fill_parallelograms(got, boxes, channel, 200)
+    want = np.zeros_like(got)
+    for box, ch in zip(boxes, channel):
+        want[ch][coverage_mask(box, want.shape[1:])] = 200
+    np.testing.assert_array_equal(got, want)
+    if scale < 1:  # every tiny box inside the image still shows
+        inside = ((boxes >= 0) & (boxes <= [40, 36])).all(axis=(1, 2))
+        for box, ch in zip(boxes[inside], channel[inside]):
+            col, row = np.floor(box.mean(axis=0) + 0.5).astype(int)
+            assert got[ch, row, col] == 200
+
+
+def test_fill_parallelograms_rejects_bad_input():
+    from rasterkit.layers.draw import fill_parallelograms
+
+    out = np.zeros((2, 8, 8), np.uint8)
+    box = np.array([[[1.0, 1.0], [3.0, 1.0], [3.0, 2.0], [1.0, 2.0]]])
+    with pytest.raises(ValueError, match="channel"):
+        fill_parallelograms(out, box, np.array([2]), 255)
+    with pytest.raises(ValueError, match="finite"):
+        fill_parallelograms(out, np.where(box == 3.0, np.nan, box), np.array([0]), 255)
+    with pytest.raises(ValueError, match="uint8"):
+        fill_parallelograms(out.astype(np.int16), box, np.array([0]), 255)
+    fill_parallelograms(out, box[:0], np.array([], int), 255)
+    assert not out.any()
 
 
 def test_simplified_polylines_stay_within_tolerance():

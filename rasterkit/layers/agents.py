@@ -4,7 +4,14 @@ Channel ``t`` of ``n_steps`` holds the filled boxes of the agents valid at histo
 step ``t`` (the first channel is the oldest step, the last the current one), value
 ``value`` on background 0. Box corners of every agent at every history step are
 computed once per scene in world coordinates; each target then transforms them in
-one matrix product.
+one pass.
+
+Two fill rules (``fill``): ``coverage`` (default) sets every pixel a box touches,
+with a compiled scan-line loop (:func:`~rasterkit.layers.draw.fill_parallelograms`);
+``opencv`` is the authors' renderer, OpenCV ``fillPoly`` on fixed-point corners
+truncated towards zero, kept for the reference preset. OpenCV fills several
+polygons of one call with the even-odd rule, so that path groups overlapping boxes
+into separate calls (a per-scene overlap test) and draws parked agents once.
 """
 
 from __future__ import annotations
@@ -18,7 +25,7 @@ import numpy as np
 
 from rasterkit.frame import AgentFrame
 from rasterkit.layers.base import Layer
-from rasterkit.layers.draw import cull_boxes, fill_boxes, overlap_groups
+from rasterkit.layers.draw import cull_boxes, fill_boxes, fill_parallelograms, overlap_groups
 from rasterkit.scene import CURRENT, N_HISTORY, Scene
 
 # Slack (metres) of the per-scene overlap test; far above sub-pixel rounding (~2 mm).
@@ -35,12 +42,15 @@ class AgentBoxParams:
     then has -1 x -1, drawn as a 1 m x 1 m square).
     ``min_id``: agents whose ``state/id`` is below it are not drawn (the reference
     renderer uses 1, which hides a real agent with id 0); None draws all.
+    ``fill``: ``coverage`` sets every pixel a box touches; ``opencv`` draws as the
+    reference renderer does (see the module docstring).
     """
 
     n_steps: int = N_HISTORY
     box_size: Literal["step", "current"] = "step"
     min_id: int | None = None
     value: int = 255
+    fill: Literal["coverage", "opencv"] = "coverage"
 
     def __post_init__(self) -> None:
         if not 1 <= self.n_steps <= N_HISTORY:
@@ -49,6 +59,8 @@ class AgentBoxParams:
             raise ValueError("box_size must be 'step' or 'current'")
         if not 0 <= self.value <= 255:
             raise ValueError("value must be in 0..255")
+        if self.fill not in ("coverage", "opencv"):
+            raise ValueError("fill must be 'coverage' or 'opencv'")
 
 
 @functools.lru_cache(maxsize=2)
@@ -83,9 +95,13 @@ def world_boxes(scene: Scene, n_steps: int, box_size: str) -> np.ndarray:
 
 @dataclass(frozen=True, eq=False)
 class PreparedBoxes:
-    """World-frame box corners (A, T, 4, 2); the boxes to draw per step (A, T); their
-    drawing groups (A, T), which keep overlapping boxes of a step apart; and the
-    agents whose box is the same at every step (A,), drawn once for all steps."""
+    """World-frame box corners (A, T, 4, 2) and the boxes to draw per step (A, T).
+
+    For the ``opencv`` fill only: drawing groups (A, T), which keep overlapping boxes
+    of a step apart, and the agents whose box is the same at every step (A,), drawn
+    once for all steps (and then not in ``drawable``). The ``coverage`` fill needs
+    neither: its groups are all 0 and no agent is static.
+    """
 
     corners: np.ndarray
     drawable: np.ndarray
@@ -114,13 +130,14 @@ class _AgentBoxLayer(Layer):
         if p.min_id is not None:
             drawable &= (agents.id >= p.min_id)[:, None]
         drawable &= np.isfinite(corners).all(axis=(2, 3))
-        if self._may_overlap:
-            groups = overlap_groups(corners, drawable, margin=OVERLAP_MARGIN_M)
-        else:
-            groups = np.zeros(drawable.shape, np.int16)
-        # Parked agents: the same box at every step is drawn once and copied to all steps.
-        static = drawable.all(axis=1) & (corners == corners[:, :1]).all(axis=(1, 2, 3))
-        static &= p.n_steps > 1
+        static = np.zeros(len(drawable), bool)
+        groups = np.zeros(drawable.shape, np.int16)
+        if p.fill == "opencv":
+            if self._may_overlap:
+                groups = overlap_groups(corners, drawable, margin=OVERLAP_MARGIN_M)
+            # Parked agents: the same box at every step is drawn once and copied to all steps.
+            static = drawable.all(axis=1) & (corners == corners[:, :1]).all(axis=(1, 2, 3))
+            static &= p.n_steps > 1
         return PreparedBoxes(corners, drawable & ~static[:, None], groups, static)
 
     @abstractmethod
@@ -129,6 +146,11 @@ class _AgentBoxLayer(Layer):
 
     def render(self, prepared: PreparedBoxes, frame: AgentFrame, out: np.ndarray) -> None:
         who = self._agents_mask(prepared.drawable.shape[0], frame.agent_index)
+        if self.params.fill == "coverage":
+            agent_idx, step_idx = np.nonzero(prepared.drawable & who[:, None])
+            boxes = frame.to_pixels(prepared.corners[agent_idx, step_idx])
+            fill_parallelograms(out, boxes, step_idx, self.params.value)
+            return
         shift, value = frame.geometry.subpixel_bits, self.params.value
         static = np.flatnonzero(prepared.static & who)
         if len(static):

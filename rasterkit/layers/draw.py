@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import functools
 import itertools
+import math
+from collections.abc import Callable
 
 import cv2
 import numpy as np
@@ -39,6 +42,81 @@ def fill_boxes(
         group = boxes[groups == g]
         if len(group):
             cv2.fillPoly(img, group, value, lineType=cv2.LINE_8, shift=shift)
+
+
+def fill_parallelograms(
+    out: np.ndarray, boxes: np.ndarray, channel: np.ndarray, value: int
+) -> None:
+    """Set to ``value`` every pixel of ``out[channel[k]]`` whose square meets box ``k``.
+
+    ``out`` is (T, H, W) uint8; ``boxes`` (n, 4, 2) holds parallelograms (agent boxes)
+    in float pixel coordinates (column, row), corners in either cyclic order;
+    ``channel`` (n,) says which of the T images each box goes to. Pixel (i, j) is the
+    square [i - 0.5, i + 0.5) x [j - 0.5, j + 0.5) around its centre (i, j), so a box
+    sets every pixel it touches: boxes smaller than a pixel still show, and the
+    result is the union of the boxes whatever their order or overlap. Boxes are
+    clipped to their own image. A compiled scan-line loop (numba, compiled on first
+    use and cached on disk): about 0.1 us per box against OpenCV ``fillPoly``'s ~1 us.
+    """
+    if out.ndim != 3 or out.dtype != np.uint8:
+        raise ValueError("out must be a (T, H, W) uint8 array")
+    boxes = np.ascontiguousarray(boxes, dtype=np.float64)
+    channel = np.ascontiguousarray(channel, dtype=np.int64)
+    if boxes.ndim != 3 or boxes.shape[1:] != (4, 2) or channel.shape != boxes.shape[:1]:
+        raise ValueError("boxes must be (n, 4, 2) and channel (n,)")
+    if len(boxes) == 0:
+        return
+    if not np.isfinite(boxes).all():
+        raise ValueError("boxes must be finite")
+    if channel.min() < 0 or channel.max() >= out.shape[0]:
+        raise ValueError(f"channel must be in 0..{out.shape[0] - 1}")
+    _compiled_fill()(out, boxes, channel, np.uint8(value))
+
+
+@functools.cache
+def _compiled_fill() -> Callable[..., None]:
+    import numba  # imported on first use: it takes ~0.5 s
+
+    return numba.njit(cache=True, nogil=True)(_fill_parallelograms_loop)
+
+
+def _fill_parallelograms_loop(
+    out: np.ndarray, boxes: np.ndarray, channel: np.ndarray, value: np.uint8
+) -> None:
+    # Per box: the leftmost corner L, the opposite (rightmost) corner R, and their
+    # common neighbours, the top T and bottom B corners. The left boundary x(y) runs
+    # L-T above L and L-B below it, and is convex, so its minimum over a row's band
+    # [lo, hi] is at y = clamp(y_L, lo, hi); likewise the right boundary's maximum.
+    height, width = out.shape[1], out.shape[2]
+    for b in range(boxes.shape[0]):
+        q = boxes[b]
+        left = 0
+        for v in range(1, 4):
+            if q[v, 0] < q[left, 0]:
+                left = v
+        right, top, bottom = (left + 2) % 4, (left + 1) % 4, (left + 3) % 4
+        if q[top, 1] > q[bottom, 1]:
+            top, bottom = bottom, top
+        xl, yl, xr, yr = q[left, 0], q[left, 1], q[right, 0], q[right, 1]
+        xt, yt, xb, yb = q[top, 0], q[top, 1], q[bottom, 0], q[bottom, 1]
+        k_lt = (xt - xl) / (yt - yl) if yt != yl else 0.0
+        k_lb = (xb - xl) / (yb - yl) if yb != yl else 0.0
+        k_rt = (xt - xr) / (yt - yr) if yt != yr else 0.0
+        k_rb = (xb - xr) / (yb - yr) if yb != yr else 0.0
+        # Rows whose band [j - 0.5, j + 0.5) meets [yt, yb], clamped before int().
+        row0 = int(math.floor(min(max(yt + 0.5, 0.0), height)))
+        row1 = int(math.floor(min(max(yb + 0.5, -1.0), height - 0.5)))
+        image = out[channel[b]]
+        for j in range(row0, row1 + 1):
+            lo, hi = max(j - 0.5, yt), min(j + 0.5, yb)
+            y = min(max(yl, lo), hi)
+            x_min = xl + (y - yl) * (k_lt if y < yl else k_lb)
+            y = min(max(yr, lo), hi)
+            x_max = xr + (y - yr) * (k_rt if y < yr else k_rb)
+            col0 = int(math.floor(min(max(x_min + 0.5, 0.0), width)))
+            col1 = int(math.floor(min(max(x_max + 0.5, -1.0), width - 0.5)))
+            for i in range(col0, col1 + 1):
+                image[j, i] = value
 
 
 def overlap_groups(polys: np.ndarray, valid: np.ndarray, margin: float) -> np.ndarray:
