@@ -103,9 +103,9 @@ def _fill_parallelograms_loop(
         k_lb = (xb - xl) / (yb - yl) if yb != yl else 0.0
         k_rt = (xt - xr) / (yt - yr) if yt != yr else 0.0
         k_rb = (xb - xr) / (yb - yr) if yb != yr else 0.0
-        # Rows whose band [j - 0.5, j + 0.5) meets [yt, yb], clamped before int().
-        row0 = int(math.floor(min(max(yt + 0.5, 0.0), height)))
-        row1 = int(math.floor(min(max(yb + 0.5, -1.0), height - 0.5)))
+        # Rows whose band [j - 0.5, j + 0.5) meets [yt, yb], clamped before rounding.
+        row0 = math.floor(min(max(yt + 0.5, 0.0), height))
+        row1 = math.floor(min(max(yb + 0.5, -1.0), height - 0.5))
         image = out[channel[b]]
         for j in range(row0, row1 + 1):
             lo, hi = max(j - 0.5, yt), min(j + 0.5, yb)
@@ -113,8 +113,8 @@ def _fill_parallelograms_loop(
             x_min = xl + (y - yl) * (k_lt if y < yl else k_lb)
             y = min(max(yr, lo), hi)
             x_max = xr + (y - yr) * (k_rt if y < yr else k_rb)
-            col0 = int(math.floor(min(max(x_min + 0.5, 0.0), width)))
-            col1 = int(math.floor(min(max(x_max + 0.5, -1.0), width - 0.5)))
+            col0 = math.floor(min(max(x_min + 0.5, 0.0), width))
+            col1 = math.floor(min(max(x_max + 0.5, -1.0), width - 0.5))
             for i in range(col0, col1 + 1):
                 image[j, i] = value
 
