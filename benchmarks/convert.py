@@ -4,7 +4,8 @@ Runs ``rasterkit.convert`` on one worker process (one core) for
   * the real WOMD record (replicated into one shard so the timing is stable), and
   * synthetic WOMD-schema shards (128 agents, 91 steps, 20000 roadgraph points),
 in the default selection (tracks_to_predict) and in ``--select all``, and prints
-one table. Usage::
+one table. Rates are the shard task's own time (read, parse, rasterize, write);
+the once-per-conversion start-up is printed apart. Usage::
 
     python benchmarks/convert.py [--real PATH] [--copies 40] [--scenarios 24]
 
@@ -55,6 +56,7 @@ def _run(name: str, shard: str, out: Path, preset: str, selection: str) -> dict:
         "kb": store.nbytes_on_disk() / n / 1e3,
         "files": 1000 * store.n_files() / n,
         "rss": result.peak_rss_mb,
+        "fixed": wall - sec["total"],
     }
 
 
@@ -105,7 +107,7 @@ def main() -> None:
     head = (
         f"{'data':<15} {'preset':<20} {'select':<17} {'samples':>7} {'smp/s/core':>10} {'best':>5} "
         f"{'read':>6} {'parse':>6} {'raster':>6} {'write':>6} {'KB/smp':>6} "
-        f"{'files/1k':>8} {'RSS MB':>6}"
+        f"{'files/1k':>8} {'RSS MB':>6} {'fixed s':>7}"
     )
     print(
         f"\nend to end on one worker process, median (and best) of {args.repeat} round-robin"
@@ -118,8 +120,12 @@ def main() -> None:
             f"{r['data']:<15} {r['preset']:<20} {r['select']:<17} {r['samples']:>7} "
             f"{r['per_core']:>10.0f} {r['best']:>5.0f} {r['read']:>6.2f} {r['parse']:>6.2f} "
             f"{r['raster']:>6.2f} {r['write']:>6.2f} {r['kb']:>6.1f} {r['files']:>8.1f} "
-            f"{r['rss']:>6.0f}"
+            f"{r['rss']:>6.0f} {r['fixed']:>7.2f}"
         )
+    print(
+        "fixed s: wall-clock seconds of the conversion outside the shard task (store"
+        " creation, worker start-up incl. loading the compiled kernels), once per run"
+    )
 
 
 if __name__ == "__main__":

@@ -87,9 +87,14 @@ def _call(fn: TaskFn, task: Any, q: Any) -> Any:
 
 
 class ProcessExecutor(Executor):
-    """Runs tasks on ``workers`` local processes (forkserver: no forked zarr threads)."""
+    """Runs tasks on ``workers`` local processes.
 
-    def __init__(self, workers: int, preload: tuple[str, ...] = ("rasterkit.convert",)) -> None:
+    Workers fork from a forkserver (no forked zarr threads) that first imports the
+    ``preload`` modules; by default the conversion code and its compiled kernels,
+    so workers start ready to run.
+    """
+
+    def __init__(self, workers: int, preload: tuple[str, ...] = ("rasterkit._preload",)) -> None:
         if workers < 1:
             raise ValueError("workers must be >= 1")
         self.workers = workers

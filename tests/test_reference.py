@@ -84,3 +84,29 @@ def test_default_preset_differs_where_the_spec_says(real_record, reference_store
             assert new["raster"][24, row, col] == 255
             assert ref["raster"][24, row, col] == 0
     assert seen > 0
+
+
+def test_coverage_fill_draws_the_golden_boxes(real_record, reference_dir):
+    """The default ``coverage`` box fill, swapped into the reference preset, against the
+    authors' OpenCV boxes: the same boxes, each pixel a box touches (so slightly more)."""
+    from rasterkit.rasterize import Rasterizer
+    from rasterkit.womd import iter_records, parse_scene
+
+    coverage = {"fill": "coverage"}
+    spec = get_preset("motioncnn-reference").with_layers(
+        params={"target_history": coverage, "other_agents": coverage}
+    )
+    rasterizer = Rasterizer(spec)
+    ((_, raw),) = list(iter_records(str(real_record)))
+    scene = parse_scene(raw)
+    for path in sorted(reference_dir.glob("*.npz")):
+        g = np.load(path)
+        (slot,) = np.flatnonzero(scene.agents.id == int(g["object_id"]))
+        ours = rasterizer.render(scene, rasterizer.frames(scene, [int(slot)]))[0] > 0
+        golden = g["raster"].transpose(2, 0, 1) > 0
+        for channels in (slice(3, 14), slice(14, 25)):  # target history, other agents
+            a, b = ours[channels], golden[channels]
+            overlap = (a & b).sum()
+            assert overlap / b.sum() >= 0.95, f"{path.name}: golden pixels missed"
+            assert overlap / (a | b).sum() >= 0.75, f"{path.name}: boxes differ"
+            assert a.sum() <= 1.4 * b.sum(), f"{path.name}: boxes too large"

@@ -73,11 +73,19 @@ def fill_parallelograms(
     _compiled_fill()(out, boxes, channel, np.uint8(value))
 
 
+def warm_up() -> None:
+    """Compile the JIT kernels now (or load them from numba's disk cache), rather than
+    on first use: worker processes forked afterwards inherit them."""
+    _compiled_fill()
+
+
 @functools.cache
 def _compiled_fill() -> Callable[..., None]:
-    import numba  # imported on first use: it takes ~0.5 s
+    import numba  # imported on first use: it takes ~0.3 s
 
-    return numba.njit(cache=True, nogil=True)(_fill_parallelograms_loop)
+    # An explicit signature compiles (or loads from the cache) here, not at the first call.
+    signature = "void(uint8[:, :, :], float64[:, :, ::1], int64[::1], uint8)"
+    return numba.njit(signature, cache=True, nogil=True)(_fill_parallelograms_loop)
 
 
 def _fill_parallelograms_loop(
