@@ -5,7 +5,7 @@ Runs ``rasterkit.convert`` on one worker process (one core) for
   * synthetic WOMD-schema shards (128 agents, 91 steps, 20000 roadgraph points),
 in the default selection (tracks_to_predict) and in ``--select all``, and prints
 one table. Rates are the shard task's own time (read, parse, rasterize, write);
-the once-per-conversion start-up is printed apart. Usage::
+the once-per-conversion worker start-up is printed apart. Usage::
 
     python benchmarks/convert.py [--real PATH] [--copies 40] [--scenarios 24]
 
@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import os
 import shutil
+import subprocess
 import sys
 import tempfile
 import time
@@ -56,8 +57,15 @@ def _run(name: str, shard: str, out: Path, preset: str, selection: str) -> dict:
         "kb": store.nbytes_on_disk() / n / 1e3,
         "files": 1000 * store.n_files() / n,
         "rss": result.peak_rss_mb,
-        "fixed": wall - sec["total"],
     }
+
+
+def _startup_seconds() -> float:
+    """Wall-clock seconds for a fresh interpreter to import the forkserver's preload."""
+    subprocess.run([sys.executable, "-c", "import rasterkit._preload"], check=True)  # warm cache
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-c", "import rasterkit._preload"], check=True)
+    return time.perf_counter() - t0
 
 
 def main() -> None:
@@ -70,6 +78,7 @@ def main() -> None:
     args = ap.parse_args()
     single_thread_environment()  # one core per worker, as `rasterkit convert` runs them
 
+    startup = _startup_seconds()
     tmp = Path(tempfile.mkdtemp(prefix="rasterkit-bench-"))
     try:
         datasets = []
@@ -107,7 +116,7 @@ def main() -> None:
     head = (
         f"{'data':<15} {'preset':<20} {'select':<17} {'samples':>7} {'smp/s/core':>10} {'best':>5} "
         f"{'read':>6} {'parse':>6} {'raster':>6} {'write':>6} {'KB/smp':>6} "
-        f"{'files/1k':>8} {'RSS MB':>6} {'fixed s':>7}"
+        f"{'files/1k':>8} {'RSS MB':>6}"
     )
     print(
         f"\nend to end on one worker process, median (and best) of {args.repeat} round-robin"
@@ -120,11 +129,11 @@ def main() -> None:
             f"{r['data']:<15} {r['preset']:<20} {r['select']:<17} {r['samples']:>7} "
             f"{r['per_core']:>10.0f} {r['best']:>5.0f} {r['read']:>6.2f} {r['parse']:>6.2f} "
             f"{r['raster']:>6.2f} {r['write']:>6.2f} {r['kb']:>6.1f} {r['files']:>8.1f} "
-            f"{r['rss']:>6.0f} {r['fixed']:>7.2f}"
+            f"{r['rss']:>6.0f}"
         )
     print(
-        "fixed s: wall-clock seconds of the conversion outside the shard task (store"
-        " creation, worker start-up incl. loading the compiled kernels), once per run"
+        f"worker start-up, once per conversion (a fresh interpreter importing what the"
+        f" forkserver preloads, compiled kernels included): {startup:.2f} s"
     )
 
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import functools
-import itertools
 import math
 from collections.abc import Callable
 
@@ -70,22 +69,23 @@ def fill_parallelograms(
         raise ValueError("boxes must be finite")
     if channel.min() < 0 or channel.max() >= out.shape[0]:
         raise ValueError(f"channel must be in 0..{out.shape[0] - 1}")
-    _compiled_fill()(out, boxes, channel, np.uint8(value))
+    _compiled("fill")(out, boxes, channel, np.uint8(value))
 
 
 def warm_up() -> None:
     """Compile the JIT kernels now (or load them from numba's disk cache), rather than
     on first use: worker processes forked afterwards inherit them."""
-    _compiled_fill()
+    for name in _KERNELS:
+        _compiled(name)
 
 
 @functools.cache
-def _compiled_fill() -> Callable[..., None]:
+def _compiled(name: str) -> Callable[..., None]:
     import numba  # imported on first use: it takes ~0.3 s
 
+    loop, signature = _KERNELS[name]
     # An explicit signature compiles (or loads from the cache) here, not at the first call.
-    signature = "void(uint8[:, :, :], float64[:, :, ::1], int64[::1], uint8)"
-    return numba.njit(signature, cache=True, nogil=True)(_fill_parallelograms_loop)
+    return numba.njit(signature, cache=True, nogil=True)(loop)
 
 
 def _fill_parallelograms_loop(
@@ -240,23 +240,60 @@ def simplify_polylines(
 
     WOMD samples the roadgraph every ~0.5 m, far below a pixel at MotionCNN's scale;
     a tolerance well under a pixel keeps the drawing and cuts the points ~10-fold.
-    Returns new float64 (points, offsets) with the same polylines in the same order.
-    (OpenCV's ``approxPolyDP`` per polyline: 3x faster here than shapely's vectorised
-    ``simplify``, whose geometry construction dominates.)
+    Every dropped point lies within ``tolerance`` of the simplified polyline (distance
+    to its segments). Returns new float64 (points, offsets) with the same polylines
+    in the same order. One compiled call for all polylines (numba): ~0.1 ms for a
+    WOMD scene, against ~1.5 ms for OpenCV's ``approxPolyDP`` called per polyline.
     """
     if tolerance <= 0 or len(points) == 0:
         return points, offsets
-    pts = np.ascontiguousarray(points, dtype=np.float32)
-    bounds = offsets.tolist()
-    pieces = []
-    for a, b in itertools.pairwise(bounds):
-        line = pts[a:b]
-        pieces.append(
-            cv2.approxPolyDP(line, tolerance, False).reshape(-1, 2) if b - a > 2 else line
-        )
-    lengths = [len(p) for p in pieces]
-    new_offsets = np.concatenate(([0], np.cumsum(lengths))).astype(np.int64)
-    return np.concatenate(pieces).astype(np.float64), new_offsets
+    pts = np.ascontiguousarray(points, dtype=np.float64)
+    offsets = np.ascontiguousarray(offsets, dtype=np.int64)
+    keep = np.zeros(len(pts), bool)
+    _compiled("simplify")(pts, offsets, float(tolerance), keep)
+    kept_before = np.concatenate(([0], np.cumsum(keep)))
+    return pts[keep], kept_before[offsets].astype(np.int64)
+
+
+def _simplify_loop(
+    points: np.ndarray, offsets: np.ndarray, tolerance: float, keep: np.ndarray
+) -> None:
+    # Douglas-Peucker per polyline with an explicit stack of (first, last) index
+    # ranges: keep the point farthest from the segment first-last if it is farther
+    # than the tolerance, then split the range there.
+    tol2 = tolerance * tolerance
+    stack = np.empty((len(points) + 2, 2), np.int64)
+    for k in range(len(offsets) - 1):
+        a, b = offsets[k], offsets[k + 1]
+        if b - a <= 2:
+            keep[a:b] = True
+            continue
+        keep[a] = True
+        keep[b - 1] = True
+        stack[0, 0], stack[0, 1] = a, b - 1
+        top = 1
+        while top > 0:
+            top -= 1
+            first, last = stack[top, 0], stack[top, 1]
+            if last - first < 2:
+                continue
+            x0, y0 = points[first, 0], points[first, 1]
+            dx, dy = points[last, 0] - x0, points[last, 1] - y0
+            length2 = dx * dx + dy * dy
+            far, far_d2 = -1, -1.0
+            for i in range(first + 1, last):
+                px, py = points[i, 0] - x0, points[i, 1] - y0
+                if length2 > 0:
+                    u = min(max((px * dx + py * dy) / length2, 0.0), 1.0)
+                    px, py = px - u * dx, py - u * dy
+                d2 = px * px + py * py
+                if d2 > far_d2:
+                    far, far_d2 = i, d2
+            if far_d2 > tol2:
+                keep[far] = True
+                stack[top, 0], stack[top, 1] = first, far
+                stack[top + 1, 0], stack[top + 1, 1] = far, last
+                top += 2
 
 
 def visible_polylines(
@@ -276,3 +313,13 @@ def visible_polylines(
     out = np.zeros(n, bool)
     out[nonempty] = vis
     return out
+
+
+#: The compiled kernels: loop function and numba signature, by name.
+_KERNELS = {
+    "fill": (
+        _fill_parallelograms_loop,
+        "void(uint8[:, :, :], float64[:, :, ::1], int64[::1], uint8)",
+    ),
+    "simplify": (_simplify_loop, "void(float64[:, ::1], int64[::1], float64, boolean[::1])"),
+}

@@ -106,6 +106,14 @@ class PreparedMap:
     disk_value: int
 
 
+def _lookup(table: dict[int, int], types: np.ndarray) -> np.ndarray:
+    """(L,) int64 value of each polyline's type in ``table`` (0 for other types)."""
+    lut = np.zeros(max(table) + 1, np.int64)
+    lut[list(table)] = list(table.values())
+    inside = (types >= 0) & (types < len(lut))
+    return np.where(inside, lut[np.clip(types, 0, len(lut) - 1)], 0)
+
+
 def current_light_states(scene: Scene) -> dict[str, set[int]]:
     """Lane ids under a valid current traffic light, by colour (green/yellow/red/unknown)."""
     tl = scene.traffic_lights
@@ -170,16 +178,16 @@ class RoadmapLayer(Layer):
         types = rg.types
         lists = []
         for channel, table in ((0, LANE_VALUES), (1, BOUNDARY_VALUES)):
-            values = np.zeros(len(rg), np.int64)
-            for t, v in table.items():
-                values[types == t] = v
+            values = _lookup(table, types)
             # Higher values (more important classes) are drawn last, on top.
             member = np.flatnonzero(values > 0)
             order = member[np.argsort(values[member], kind="stable")]
             lists.append(DrawList(channel, order, values, closed=False))
-        values = np.zeros(len(rg), np.int64)
-        values[types == CROSSWALK] = CONTROL_VALUES["crosswalk"]
-        values[types == SPEED_BUMP] = CONTROL_VALUES["speed_bump"]
+        polygon_values = {
+            CROSSWALK: CONTROL_VALUES["crosswalk"],
+            SPEED_BUMP: CONTROL_VALUES["speed_bump"],
+        }
+        values = _lookup(polygon_values, types)
         polygons = np.flatnonzero(values > 0)
         order = polygons[np.argsort(values[polygons], kind="stable")]
         lists.append(DrawList(2, order, values.copy(), closed=True))
