@@ -30,6 +30,7 @@ Dask is optional: ``pip install 'rasterkit[dask]'``.
 from __future__ import annotations
 
 import contextlib
+import importlib
 import os
 import queue as queue_mod
 import re
@@ -125,6 +126,16 @@ class _Attempt:
     labels: dict[str, Any] = field(default_factory=dict)
 
 
+class WorkerSetupError(RasterkitError):
+    """The cluster's workers could not prepare for the run (e.g. rasterkit missing)."""
+
+
+def _import_modules(names: tuple[str, ...]) -> None:
+    """Import ``names`` on a worker (the executor's ``preload``)."""
+    for name in names:
+        importlib.import_module(name)
+
+
 def _run_attempt(fn: TaskFn, task: Any, topic: str, index: int) -> _Attempt:
     """One attempt of ``fn(task, report)`` on a Dask worker (a module-level function,
     so that it pickles by reference)."""
@@ -202,8 +213,11 @@ class DaskExecutor(Executor):
     ``local_workers=N``. ``local:N`` / ``local_workers`` start a
     ``distributed.LocalCluster`` of N single-threaded worker processes for the run
     and close it afterwards. ``retries``: how often Dask reruns a task that raised
-    an unexpected exception. Raises :class:`DaskNotInstalledError` if Dask is not
-    installed, ``ValueError`` on a bad address.
+    an unexpected exception. ``preload``: modules every worker present at the start
+    of a run imports before the tasks are submitted (by default the conversion code
+    and its compiled kernels; workers that join later import them with their first
+    task). Raises :class:`DaskNotInstalledError` if Dask is not installed,
+    ``ValueError`` on a bad address.
     """
 
     def __init__(
@@ -213,6 +227,7 @@ class DaskExecutor(Executor):
         scheduler_file: str | os.PathLike[str] | None = None,
         local_workers: int | None = None,
         retries: int = 2,
+        preload: tuple[str, ...] = ("rasterkit._preload",),
     ) -> None:
         _import_distributed()
         if scheduler is not None:
@@ -240,6 +255,7 @@ class DaskExecutor(Executor):
         self.scheduler_file = os.fspath(scheduler_file) if scheduler_file is not None else None
         self.local_workers = local_workers
         self.retries = retries
+        self.preload = tuple(preload)
 
     @property
     def remote(self) -> bool:
@@ -307,6 +323,14 @@ class DaskExecutor(Executor):
                 return
 
         with self._client() as client:
+            if self.preload:
+                try:
+                    client.run(_import_modules, self.preload)
+                except Exception as exc:
+                    raise WorkerSetupError(
+                        f"Dask workers could not import {', '.join(self.preload)}: {exc} "
+                        "(every worker needs rasterkit installed, the same version as here)"
+                    ) from exc
             client.subscribe_topic(topic, inbox.put)
             futures: dict[Any, Any] = {}
             try:

@@ -17,7 +17,13 @@ from click.testing import CliRunner
 import rasterkit.convert as rk_convert
 from cli.rasterkit_cli import main as cli
 from rasterkit.convert import ConvertOptions, ShardError, convert, convert_shard
-from rasterkit.dask_executor import DaskExecutor, DaskNotInstalledError, _Attempt, _ProgressRelay
+from rasterkit.dask_executor import (
+    DaskExecutor,
+    DaskNotInstalledError,
+    WorkerSetupError,
+    _Attempt,
+    _ProgressRelay,
+)
 from rasterkit.presets import get_preset
 from rasterkit.store import TMP_PREFIX, open_store
 from rasterkit.womd import corrupt_shard, write_example_dataset
@@ -208,6 +214,17 @@ def test_worker_killed_mid_shard_is_rerun_and_store_equals_uninterrupted(
     # The tmp part of the dead worker is gone.
     assert not any(Path(p).exists() for p in killed["tmp"])
     assert _leftovers(out) == []
+
+
+@pytest.mark.slow
+@needs_dask
+def test_workers_import_the_preload_before_any_task(shards, cluster, tmp_path):
+    # A preload that cannot be imported fails the run before a task or a part exists.
+    executor = DaskExecutor(cluster.scheduler_address, preload=("rasterkit_no_such_module",))
+    out = tmp_path / "never.zarr"
+    with pytest.raises(WorkerSetupError, match="could not import rasterkit_no_such_module"):
+        convert(shards[:1], str(out), _options(), executor=executor)
+    assert not (out / "parts" / "00000").exists() and _leftovers(out) == []
 
 
 @pytest.mark.slow
