@@ -363,6 +363,14 @@ class _Location:
     def read_json(self, key: str) -> Any:
         return json.loads(self.read(key))
 
+    def write_many(self, files: Mapping[str, bytes]) -> None:
+        """Write several keys; one batched call on remote file systems."""
+        if self.local:
+            for key, data in files.items():
+                self.write(key, data)
+        elif files:
+            self.fs.pipe({self.path(k): v for k, v in files.items()})
+
     def write(self, key: str, data: bytes) -> None:
         """Write ``data`` at ``key``; atomic on local paths (tmp file + rename)."""
         if self.local:
@@ -973,21 +981,6 @@ class PartWriter:
         self._n_shards += 1
         self._chunks = []
 
-    def _write_raster_metadata(self) -> None:
-        """The raster array's zarr.json, for the samples written (no data is touched)."""
-        c, h, w = self._dims["C"], self._dims["H"], self._dims["W"]
-        self._group.create_array(
-            "raster",
-            shape=(self.n_samples, c, h, w),
-            dtype="uint8",
-            chunks=(1, c, h, w),
-            shards=(self._shard, c, h, w),
-            compressors=_zarr_compressors(self._codec),
-            fill_value=0,
-            config={"write_empty_chunks": True},
-            dimension_names=("sample", "channel", "y", "x"),
-        )
-
     def commit(self, attrs: Mapping[str, Any] | None = None) -> dict[str, Any]:
         """Write the rest, then make the part visible. Returns a summary dict
         (part, samples, scenes, shards, bytes, files).
@@ -1004,46 +997,9 @@ class PartWriter:
         try:
             self._ensure_group()
             self._flush_shard()
-            self._write_raster_metadata()
-            small_codec = _zarr_compressors(_SMALL_ARRAY_CODEC)
-            for k in _SMALL_SAMPLE_FIELDS:
-                spec = SCHEMA[k]
-                data = _concat(self._small[k], spec.item_shape(self._dims), spec.dtype)
-                self._small_array(k, data, small_codec)
-            for k in SCENE_FIELDS:
-                spec = SCHEMA[k]
-                data = _concat(self._scenes[k], spec.item_shape(self._dims), spec.dtype)
-                if k in _SHARDED_SCENE_FIELDS:
-                    n_shard = max(SCENE_CHUNK, -(-data.shape[0] // SCENE_CHUNK) * SCENE_CHUNK)
-                    arr = self._group.create_array(
-                        k,
-                        shape=data.shape,
-                        dtype=data.dtype,
-                        chunks=(SCENE_CHUNK, *data.shape[1:]),
-                        shards=(n_shard, *data.shape[1:]),
-                        compressors=small_codec,
-                        config={"write_empty_chunks": True},
-                    )
-                    if data.shape[0]:
-                        arr[:] = data
-                else:
-                    self._small_array(k, data, small_codec)
-            marker = {
-                "n_samples": self.n_samples,
-                "n_scenes": self.n_scenes,
-                "written": _now(),
-            }
-            self._group.attrs.put(
-                {
-                    "complete": True,
-                    "part": self.name,
-                    "n_samples": self.n_samples,
-                    "n_scenes": self.n_scenes,
-                    "written": marker["written"],
-                    "rasterkit_version": _rasterkit_version(),
-                    "attrs": self._attrs,
-                }
-            )
+            marker = {"n_samples": self.n_samples, "n_scenes": self.n_scenes, "written": _now()}
+            files = self._metadata_and_small_arrays(marker["written"])
+            self._loc.write_many({f"{self._key}/{k}": v for k, v in files.items()})
             self._loc.write(f"{self._key}/{COMPLETE_KEY}", json.dumps(marker).encode())
             if self._key != self._final_key:
                 self._rename_into_place()
@@ -1060,18 +1016,62 @@ class PartWriter:
             "files": self._loc.count_files(self._final_key),
         }
 
-    def _small_array(self, name: str, data: np.ndarray, codec: Any) -> None:
-        dtype: Any = str if SCHEMA[name].dtype == "str" else data.dtype
-        arr = self._group.create_array(
-            name,
-            shape=data.shape,
-            dtype=dtype,
-            chunks=(max(1, data.shape[0]), *data.shape[1:]),
-            compressors=codec,
-            config={"write_empty_chunks": True},
+    def _metadata_and_small_arrays(self, written: str) -> dict[str, bytes]:
+        """Every file of the part but the raster shards and the commit marker, by key.
+
+        zarr builds them in memory (the part group with its final attributes, the
+        raster array's metadata, every small array); they are then written in one
+        batch, which costs a fraction of zarr's one round trip per file.
+        """
+        files: dict[str, Any] = {}
+        group = zarr.create_group(
+            store=zarr.storage.MemoryStore(files),
+            attributes={
+                "complete": True,
+                "part": self.name,
+                "n_samples": self.n_samples,
+                "n_scenes": self.n_scenes,
+                "written": written,
+                "rasterkit_version": _rasterkit_version(),
+                "attrs": self._attrs,
+            },
         )
-        if data.shape[0]:
-            arr[:] = data
+        c, h, w = self._dims["C"], self._dims["H"], self._dims["W"]
+        group.create_array(  # metadata only: the shards are written already
+            "raster",
+            shape=(self.n_samples, c, h, w),
+            dtype="uint8",
+            chunks=(1, c, h, w),
+            shards=(self._shard, c, h, w),
+            compressors=_zarr_compressors(self._codec),
+            fill_value=0,
+            config={"write_empty_chunks": True},
+            dimension_names=("sample", "channel", "y", "x"),
+        )
+        small_codec = _zarr_compressors(_SMALL_ARRAY_CODEC)
+        for k in (*_SMALL_SAMPLE_FIELDS, *SCENE_FIELDS):
+            spec = SCHEMA[k]
+            parts = self._small[k] if k in self._small else self._scenes[k]
+            data = _concat(parts, spec.item_shape(self._dims), spec.dtype)
+            if k in _SHARDED_SCENE_FIELDS:
+                n_shard = max(SCENE_CHUNK, -(-data.shape[0] // SCENE_CHUNK) * SCENE_CHUNK)
+                chunking = {
+                    "chunks": (SCENE_CHUNK, *data.shape[1:]),
+                    "shards": (n_shard, *data.shape[1:]),
+                }
+            else:
+                chunking = {"chunks": (max(1, data.shape[0]), *data.shape[1:])}
+            arr = group.create_array(
+                k,
+                shape=data.shape,
+                dtype=str if spec.dtype == "str" else data.dtype,
+                compressors=small_codec,
+                config={"write_empty_chunks": True},
+                **chunking,
+            )
+            if data.shape[0]:
+                arr[:] = data
+        return {k: v.to_bytes() for k, v in files.items()}
 
     def _rename_into_place(self) -> None:
         loc = self._loc
