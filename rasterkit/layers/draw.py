@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import functools
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import cv2
 import numpy as np
@@ -206,13 +206,16 @@ def _corner_max(a: np.ndarray, axis: int = 1) -> np.ndarray:
 def draw_polylines_runs(
     img: np.ndarray,
     points: np.ndarray,
-    offsets: np.ndarray,
+    offsets: Sequence[int],
     order: np.ndarray,
     values: np.ndarray,
     closed: bool,
     shift: int,
 ) -> None:
     """Draw polylines ``order`` (indices into ``offsets``) in that order, each in its value.
+
+    ``offsets`` (L + 1) delimit the polylines in ``points``; a list slices faster
+    than an array.
 
     ``values`` holds one value (L,) or one colour (L, channels) per polyline.
     Consecutive polylines of equal value go to OpenCV in one call, which draws them

@@ -97,10 +97,12 @@ class DrawList:
 
 @dataclass(frozen=True, eq=False)
 class PreparedMap:
-    """Per-scene map data: points (world), polyline offsets, draw lists and disks."""
+    """Per-scene map data: points (world), polyline offsets (also as a list, which
+    slices the points faster per target), draw lists and disks."""
 
     points: np.ndarray
     offsets: np.ndarray
+    offset_list: list[int]
     draw_lists: tuple[DrawList, ...]
     disks: np.ndarray  # (n, 2) world centres, drawn into the control channel
     disk_value: int
@@ -160,7 +162,7 @@ class RoadmapLayer(Layer):
             disks = points[rg.offsets[stop]] if len(points) else np.zeros((0, 2))
             disk_value = CONTROL_VALUES["stop_sign"]
             points, offsets = simplify_polylines(points, offsets, self.params.simplify_tolerance)
-        return PreparedMap(points, offsets, tuple(lists), disks, disk_value)
+        return PreparedMap(points, offsets, offsets.tolist(), tuple(lists), disks, disk_value)
 
     def _reference_lists(self, scene: Scene) -> list[DrawList]:
         rg = scene.roadgraph
@@ -210,7 +212,7 @@ class RoadmapLayer(Layer):
                 # All-channel colours are drawn once into an HWC scratch image.
                 img = out[dl.channel] if dl.channel is not None else out.transpose(1, 2, 0).copy()
                 draw_polylines_runs(
-                    img, fixed, prepared.offsets, order, dl.values, dl.closed, shift
+                    img, fixed, prepared.offset_list, order, dl.values, dl.closed, shift
                 )
                 if dl.channel is None:
                     out[:] = img.transpose(2, 0, 1)
