@@ -353,6 +353,8 @@ def test_fill_parallelograms_rejects_bad_input():
         fill_parallelograms(out, np.where(box == 3.0, np.nan, box), np.array([0]), 255)
     with pytest.raises(ValueError, match="uint8"):
         fill_parallelograms(out.astype(np.int16), box, np.array([0]), 255)
+    with pytest.raises(ValueError, match="value"):
+        fill_parallelograms(out, box, np.array([0]), 256)
     fill_parallelograms(out, box[:0], np.array([], int), 255)
     assert not out.any()
 

@@ -59,6 +59,8 @@ def fill_parallelograms(
     """
     if out.ndim != 3 or out.dtype != np.uint8:
         raise ValueError("out must be a (T, H, W) uint8 array")
+    if not 0 <= value <= 255:
+        raise ValueError("value must be in 0..255")
     boxes = np.ascontiguousarray(boxes, dtype=np.float64)
     channel = np.ascontiguousarray(channel, dtype=np.int64)
     if boxes.ndim != 3 or boxes.shape[1:] != (4, 2) or channel.shape != boxes.shape[:1]:
