@@ -48,8 +48,9 @@ it (on the device); the default keeps the store's (C, H, W).
 Augmentation (off by default): ``mirror_p`` mirrors a sample about the agent's heading
 axis with that probability (raster rows flipped, ``future_xy[..., 1]`` negated; needs
 the target pixel on the middle row, as in the MotionCNN geometry). Note that mirroring
-turns right-hand traffic into left-hand traffic. The coin flips are seeded by
-``(seed, epoch, batch)``, so resumed runs see the same flips.
+turns right-hand traffic into left-hand traffic. Each sample's coin flip is a hash
+of ``(seed, epoch, sample index)``: resumed runs see the same flips, and so do runs
+on any number of ranks or with any batch size.
 """
 
 from __future__ import annotations
@@ -777,9 +778,7 @@ class BatchLoader:
         t = torch.empty(shape, dtype=torch.uint8, pin_memory=self.pin_memory)
         return None, t.numpy()
 
-    def _host(
-        self, payload: dict[str, Any], batch_no: int, stop: threading.Event | None = None
-    ) -> dict[str, Any]:
+    def _host(self, payload: dict[str, Any], stop: threading.Event | None = None) -> dict[str, Any]:
         """Payload from the DataLoader -> host tensors ready for the device."""
         gidx = payload["index"]
         f = self.dataset.fields
@@ -787,7 +786,6 @@ class BatchLoader:
             "index": torch.from_numpy(np.asarray(gidx, dtype=np.int64)),
             "future_xy": torch.from_numpy(f["future_xy"][gidx]),
             "future_valid": torch.from_numpy(f["future_valid"][gidx]),
-            "batch_no": batch_no,
             "buffer": None,
         }
         kind = payload["kind"]
@@ -826,7 +824,7 @@ class BatchLoader:
         xy = host["future_xy"].to(dev, non_blocking=nb)
         valid = host["future_valid"].to(dev, non_blocking=nb)
         if self.mirror_p > 0:
-            raster, xy = self._mirror(raster, xy, host["batch_no"])
+            raster, xy = self._mirror(raster, xy, host["index"])
         if self.transpose_hw:
             raster = raster.transpose(-1, -2)
         if self.normalize:
@@ -841,16 +839,10 @@ class BatchLoader:
         return {"raster": raster, "future_xy": xy, "future_valid": valid, "index": host["index"]}
 
     def _mirror(
-        self, raster: torch.Tensor, xy: torch.Tensor, batch_no: int
+        self, raster: torch.Tensor, xy: torch.Tensor, index: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        g = torch.Generator().manual_seed(
-            int(
-                np.random.SeedSequence([self.seed, self.sampler.epoch, batch_no]).generate_state(1)[
-                    0
-                ]
-            )
-        )
-        flip = (torch.rand(raster.shape[0], generator=g) < self.mirror_p).to(raster.device)
+        coin = _uniform(self.seed, self.sampler.epoch, index.numpy())
+        flip = torch.from_numpy(coin < self.mirror_p).to(raster.device)
         raster = torch.where(flip[:, None, None, None], raster.flip(-2), raster)
         sign = torch.where(flip, -1.0, 1.0).to(xy.dtype)
         xy = torch.stack([xy[..., 0], xy[..., 1] * sign[:, None]], dim=-1)
@@ -859,7 +851,6 @@ class BatchLoader:
     # -- iteration
 
     def __iter__(self) -> Iterator[dict[str, Any]]:
-        start = self.sampler.start
         if self._buffers is not None:
             self._buffers.reset()
         it = iter(self._loader)
@@ -873,8 +864,8 @@ class BatchLoader:
             return self._finish(host)
 
         if not self.background:
-            for n, payload in enumerate(it):
-                yield deliver(self._host(payload, start + n))
+            for payload in it:
+                yield deliver(self._host(payload))
             return
         q: queue.Queue[Any] = queue.Queue(maxsize=self.prefetch)
         stop = threading.Event()
@@ -890,8 +881,8 @@ class BatchLoader:
 
         def produce() -> None:
             try:
-                for n, payload in enumerate(it):
-                    if stop.is_set() or not put(self._host(payload, start + n, stop)):
+                for payload in it:
+                    if stop.is_set() or not put(self._host(payload, stop)):
                         return
                 put(_End())
             except _Stopped:
@@ -912,6 +903,22 @@ class BatchLoader:
         finally:
             stop.set()
             thread.join()
+
+
+def _uniform(seed: int, epoch: int, index: np.ndarray) -> np.ndarray:
+    """Uniform [0, 1) float64 per index, a pure function of (seed, epoch, index):
+    splitmix64's finaliser over a mix of the three (counter-based, no RNG state)."""
+    with np.errstate(over="ignore"):
+        z = (
+            np.uint64(seed % 2**64) * np.uint64(0x9E3779B97F4A7C15)
+            + np.uint64(epoch % 2**64) * np.uint64(0xD1B54A32D192ED03)
+            + np.asarray(index).astype(np.uint64)
+            + np.uint64(0x9E3779B97F4A7C15)
+        )
+        z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+        z ^= z >> np.uint64(31)
+    return (z >> np.uint64(11)).astype(np.float64) * 2.0**-53
 
 
 def _check_mirror(dataset: MotionDataset) -> None:

@@ -188,6 +188,28 @@ def test_loader_mirror_augmentation() -> None:
     assert not all(torch.equal(a["raster"], b["raster"]) for a, b in zip(runs[0], runs[2]))
 
 
+def test_mirror_flips_depend_on_the_sample_not_on_batching_or_rank() -> None:
+    ds = MotionDataset(small_store())
+
+    def flips(batch_size: int, rank: int = 0, world_size: int = 1) -> dict[int, bool]:
+        sampler = EpochBatchSampler(
+            len(ds), batch_size, seed=0, drop_last=False, rank=rank, world_size=world_size
+        )
+        plain = BatchLoader(ds, sampler, device="cpu", normalize=False)
+        mirrored = BatchLoader(ds, sampler, device="cpu", normalize=False, mirror_p=0.5, seed=7)
+        out = {}
+        for p, m in zip(plain, mirrored):
+            for n, i in enumerate(p["index"].tolist()):
+                out[i] = not torch.equal(p["raster"][n], m["raster"][n])
+        return out
+
+    one = flips(8)
+    assert 0 < sum(one.values()) < len(one)
+    assert flips(3) == one  # another batch size
+    ranks = {**flips(4, rank=0, world_size=2), **flips(4, rank=1, world_size=2)}
+    assert ranks == one  # two ranks together flip exactly what one process flips
+
+
 def test_pack_masks_lossless_for_any_values() -> None:
     rng = np.random.default_rng(0)
     raster = (rng.random((3, 6, 9, 7)) < 0.3).astype(np.uint8) * 255  # 63 px: not /8
