@@ -264,8 +264,9 @@ def distributed(
 
 
 class _MetricsLog:
-    """metrics.jsonl (rank 0 only): one flushed JSON line per record; on resume the
-    lines past the checkpoint's step are dropped first."""
+    """metrics.jsonl (rank 0 only): one flushed JSON line per record. On resume the
+    lines past the checkpoint's step are dropped first; a fresh run (e.g. after one
+    killed before its first checkpoint) starts the file anew."""
 
     def __init__(self, path: Path, enabled: bool, resume_step: int | None) -> None:
         self.path = path
@@ -282,7 +283,8 @@ class _MetricsLog:
                 if int(rec.get("step", 0)) <= resume_step:
                     kept.append(json.dumps(rec))
             atomic_write_bytes(("\n".join(kept) + "\n" if kept else "").encode(), path)
-        self.file = open(path, "a", encoding="utf-8")  # noqa: SIM115 - closed in close()
+        mode = "a" if resume_step is not None else "w"
+        self.file = open(path, mode, encoding="utf-8")  # noqa: SIM115 - closed in close()
 
     def write(self, record: Mapping[str, Any]) -> None:
         if self.file is not None:

@@ -115,6 +115,16 @@ def test_resume_after_kill_equals_uninterrupted(tmp_path: Path) -> None:
     np.testing.assert_allclose([lb[s] for s in la], [la[s] for s in la], rtol=1e-6)
 
 
+def test_fresh_run_after_a_kill_before_any_checkpoint_logs_only_itself(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    out.mkdir()
+    stale = {"kind": "train", "step": 1, "loss": 123.0, "lr": 0.001}
+    (out / "metrics.jsonl").write_text(json.dumps(stale) + "\n")  # the killed run's line
+    Trainer(config(out, steps=2, checkpoint_every=0)).fit()
+    losses = train_losses(out)
+    assert sorted(losses) == [1, 2] and losses[1] != 123.0
+
+
 def test_atomic_save_keeps_the_old_file_when_a_write_fails(tmp_path: Path, monkeypatch) -> None:
     path = tmp_path / "last.pt"
     atomic_save({"v": torch.ones(3)}, path)
