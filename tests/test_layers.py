@@ -342,6 +342,22 @@ def test_fill_parallelograms_sets_exactly_the_pixels_each_box_touches(scale):
             assert got[ch, row, col] == 200
 
 
+def test_kernels_compile_without_a_writable_cache(monkeypatch):
+    import numba.core.caching
+
+    from rasterkit.layers import draw
+
+    monkeypatch.setattr(numba.core.caching.CacheImpl, "_locator_classes", [])
+    draw._compiled.cache_clear()
+    try:
+        out = np.zeros((1, 4, 4), np.uint8)
+        box = np.array([[[0.2, 0.2], [1.8, 0.2], [1.8, 0.8], [0.2, 0.8]]])
+        draw.fill_parallelograms(out, box, np.array([0]), 9)
+        assert out[0, :2, :3].tolist() == [[9, 9, 9], [9, 9, 9]] and out.sum() == 6 * 9
+    finally:
+        draw._compiled.cache_clear()  # later tests load the cached kernels again
+
+
 def test_fill_parallelograms_rejects_bad_input():
     from rasterkit.layers.draw import fill_parallelograms
 

@@ -87,7 +87,12 @@ def _compiled(name: str) -> Callable[..., None]:
 
     loop, signature = _KERNELS[name]
     # An explicit signature compiles (or loads from the cache) here, not at the first call.
-    return numba.njit(signature, cache=True, nogil=True)(loop)
+    try:
+        return numba.njit(signature, cache=True, nogil=True)(loop)
+    except RuntimeError as exc:  # no writable cache directory (read-only install, no HOME)
+        if "cannot cache" not in str(exc):
+            raise
+        return numba.njit(signature, nogil=True)(loop)  # compiled for this process only
 
 
 def _fill_parallelograms_loop(
