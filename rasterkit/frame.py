@@ -137,6 +137,11 @@ class AgentFrame:
         """
         return _apply_affine(xy, self.fixed_affine).astype(np.int32)
 
+    def pixel_bounds(self, margin_px: float = 1.0) -> tuple[float, float, float, float]:
+        """(xmin, ymin, xmax, ymax) of the image in pixels, with a margin."""
+        g, m = self.geometry, margin_px
+        return (-m, -m, g.width + m, g.height + m)
+
     def pixel_bounds_fixed(self, margin_px: float = 1.0) -> tuple[int, int, int, int]:
         """(xmin, ymin, xmax, ymax) of the image in fixed-point units, with a margin."""
         g = self.geometry

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import cv2
@@ -373,6 +374,97 @@ def test_fill_parallelograms_rejects_bad_input():
         fill_parallelograms(out, box, np.array([0]), 256)
     fill_parallelograms(out, box[:0], np.array([], int), 255)
     assert not out.any()
+
+
+def _random_polylines(rng, n, lo, hi):
+    lengths = rng.integers(1, 6, n)
+    points = rng.uniform(lo, hi, (int(lengths.sum()), 2))
+    offsets = np.concatenate([[0], np.cumsum(lengths)])
+    return points, offsets
+
+
+def test_draw_polylines_sets_one_pixel_per_step_on_the_true_line():
+    from rasterkit.layers.draw import draw_polylines
+
+    rng = np.random.default_rng(5)
+    points, offsets = _random_polylines(rng, 40, 0, 40)
+    for k in range(len(offsets) - 1):
+        got = np.zeros((41, 41), np.uint8)
+        draw_polylines(got, points, offsets, np.array([k]), np.full(40, 7), closed=False)
+        want = np.zeros_like(got)
+        line = points[offsets[k] : offsets[k + 1]]
+        if len(line) == 1:
+            col, row = np.floor(line[0] + 0.5).astype(int)
+            want[row, col] = 7
+        for (x0, y0), (x1, y1) in itertools.pairwise(line):
+            # Along the major axis, every pixel centre from the rounded start to the
+            # rounded end, with the minor coordinate of the true line rounded.
+            major, a, b, da, db = (0, x0, y0, x1 - x0, y1 - y0)
+            if abs(y1 - y0) > abs(x1 - x0):
+                major, a, b, da, db = (1, y0, x0, y1 - y0, x1 - x0)
+            ends = np.floor(np.array([a, a + da]) + 0.5).astype(int)
+            steps = np.arange(ends.min(), ends.max() + 1)
+            minor = np.floor(b + (steps - a) * (db / da if da else 0.0) + 0.5).astype(int)
+            cols, rows = (steps, minor) if major == 0 else (minor, steps)
+            want[rows, cols] = 7
+        np.testing.assert_array_equal(got, want, err_msg=f"polyline {k}")
+
+
+def test_draw_polylines_stays_within_a_pixel_of_opencv():
+    from rasterkit.layers.draw import draw_polylines
+
+    rng = np.random.default_rng(6)
+    points, offsets = _random_polylines(rng, 60, 5, 95)
+    kernel = np.ones((3, 3), np.uint8)
+    for closed in (False, True):
+        for k in range(len(offsets) - 1):
+            ours = np.zeros((100, 100), np.uint8)
+            draw_polylines(ours, points, offsets, np.array([k]), np.full(60, 1), closed)
+            theirs = np.zeros_like(ours)
+            line = (points[offsets[k] : offsets[k + 1]] * 512).astype(np.int32)
+            if len(line) == 1:  # OpenCV draws nothing for one point; we draw its pixel
+                assert ours.sum() == 1
+                continue
+            cv2.polylines(theirs, [line], closed, 1, 1, cv2.LINE_8, 9)
+            assert not (ours & ~cv2.dilate(theirs, kernel)).any(), k  # ours near theirs
+            assert not (theirs & ~cv2.dilate(ours, kernel)).any(), k  # theirs near ours
+            if len(line) == 2:  # one segment: as many pixels (one per major-axis step)
+                assert abs(int(ours.sum()) - int(theirs.sum())) <= 1, k
+
+
+def test_draw_polylines_clips_order_and_closes():
+    from rasterkit.layers.draw import draw_polylines
+
+    rng = np.random.default_rng(7)
+    points, offsets = _random_polylines(rng, 30, -30, 70)  # many cross the border
+    order, values = np.arange(30), rng.integers(1, 256, 30)
+    small = np.zeros((40, 40), np.uint8)
+    draw_polylines(small, points, offsets, order, values, closed=True)
+    big = np.zeros((200, 200), np.uint8)  # the same picture on a canvas holding it all
+    draw_polylines(big, points + 100, offsets, order, values, closed=True)
+    np.testing.assert_array_equal(small, big[100:140, 100:140])
+    assert small.any()
+
+    cross = np.array([[2.0, 5.0], [8.0, 5.0], [5.0, 2.0], [5.0, 8.0]])
+    two, both = np.array([0, 2, 4]), np.array([100, 200])
+    img = np.zeros((10, 10), np.uint8)
+    draw_polylines(img, cross, two, np.array([0, 1]), both, closed=False)
+    assert img[5, 5] == 200  # drawn later, on top
+    draw_polylines(img, cross, two, np.array([1, 0]), both, closed=False)
+    assert img[5, 5] == 100
+    square = np.array([[1.0, 1.0], [6.0, 1.0], [6.0, 6.0], [1.0, 6.0]])
+    img[:] = 0
+    draw_polylines(img, square, np.array([0, 4]), np.array([0]), np.array([9]), closed=False)
+    assert not img[2:6, 1].any()  # the open polyline has no left edge
+    draw_polylines(img, square, np.array([0, 4]), np.array([0]), np.array([9]), closed=True)
+    assert (img[1:7, 1] == 9).all()
+    with pytest.raises(ValueError, match="values"):
+        draw_polylines(img, square, np.array([0, 4]), np.array([0]), np.array([256]), True)
+    with pytest.raises(ValueError, match="order"):
+        draw_polylines(img, square, np.array([0, 4]), np.array([1]), np.array([9]), True)
+    with pytest.raises(ValueError, match="finite"):
+        bad = np.where(square == 6.0, np.inf, square)
+        draw_polylines(img, bad, np.array([0, 4]), np.array([0]), np.array([9]), True)
 
 
 def test_simplified_polylines_stay_within_tolerance():

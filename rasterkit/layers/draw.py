@@ -65,12 +65,7 @@ def fill_parallelograms(
     channel = np.ascontiguousarray(channel, dtype=np.int64)
     if boxes.ndim != 3 or boxes.shape[1:] != (4, 2) or channel.shape != boxes.shape[:1]:
         raise ValueError("boxes must be (n, 4, 2) and channel (n,)")
-    if len(boxes) == 0:
-        return
-    if not np.isfinite(boxes).all():
-        raise ValueError("boxes must be finite")
-    if channel.min() < 0 or channel.max() >= out.shape[0]:
-        raise ValueError(f"channel must be in 0..{out.shape[0] - 1}")
+    # The loop checks channels and corners itself (cheaper than numpy here).
     _compiled("fill")(out, boxes, channel, np.uint8(value))
 
 
@@ -105,6 +100,11 @@ def _fill_parallelograms_loop(
     height, width = out.shape[1], out.shape[2]
     for b in range(boxes.shape[0]):
         q = boxes[b]
+        if channel[b] < 0 or channel[b] >= out.shape[0]:
+            raise ValueError("channel must index the images of out")
+        for v in range(4):
+            if not (math.isfinite(q[v, 0]) and math.isfinite(q[v, 1])):
+                raise ValueError("boxes must be finite")
         left = 0
         for v in range(1, 4):
             if q[v, 0] < q[left, 0]:
@@ -243,6 +243,90 @@ def draw_polylines_runs(
         cv2.polylines(img, lines, closed, colour, thickness=1, lineType=cv2.LINE_8, shift=shift)
 
 
+def draw_polylines(
+    img: np.ndarray,
+    points: np.ndarray,
+    offsets: np.ndarray,
+    order: np.ndarray,
+    values: np.ndarray,
+    closed: bool,
+) -> None:
+    """Draw polylines ``order`` (indices into ``offsets``) into ``img`` (H, W) uint8, in
+    that order, polyline ``i`` in ``values[i]``: later ones overwrite earlier ones.
+
+    ``points`` (P, 2) are float pixel coordinates (column, row), ``offsets`` (L + 1)
+    delimit the polylines; ``closed`` adds each polyline's closing segment. Lines are
+    one pixel wide and 8-connected: along a segment's major axis, one pixel per
+    column (or row) from its rounded start to its rounded end, the pixel nearest the
+    true line there (sub-pixel endpoints count). One compiled call (numba) for all
+    polylines, clipped to the image.
+    """
+    if img.ndim != 2 or img.dtype != np.uint8:
+        raise ValueError("img must be an (H, W) uint8 array")
+    points = np.ascontiguousarray(points, dtype=np.float64)
+    offsets = np.ascontiguousarray(offsets, dtype=np.int64)
+    order = np.ascontiguousarray(order, dtype=np.int64)
+    values = np.ascontiguousarray(values, dtype=np.int64)
+    if points.ndim != 2 or points.shape[1:] != (2,) or values.shape != (len(offsets) - 1,):
+        raise ValueError("points must be (P, 2), offsets (L + 1,) and values (L,)")
+    # The loop checks order, offsets, values and points itself (cheaper than numpy here).
+    _compiled("polylines")(img, points, offsets, order, values, closed)
+
+
+def _draw_polylines_loop(
+    img: np.ndarray,
+    points: np.ndarray,
+    offsets: np.ndarray,
+    order: np.ndarray,
+    values: np.ndarray,
+    closed: bool,
+) -> None:
+    height, width = img.shape[0], img.shape[1]
+    for k in range(len(order)):
+        line = order[k]
+        if line < 0 or line >= len(values):
+            raise ValueError("order must index the polylines")
+        a, b = offsets[line], offsets[line + 1]
+        if a < 0 or b < a or b > len(points):
+            raise ValueError("offsets must be non-decreasing indices into points")
+        if values[line] < 0 or values[line] > 255:
+            raise ValueError("values must be in 0..255")
+        for i in range(a, b):
+            if not (math.isfinite(points[i, 0]) and math.isfinite(points[i, 1])):
+                raise ValueError("points must be finite")
+        value = np.uint8(values[line])
+        n_segments = b - a - 1 + (1 if closed and b - a > 2 else 0)
+        if b - a == 1:  # a single point: its pixel
+            n_segments = 0
+            col, row = math.floor(points[a, 0] + 0.5), math.floor(points[a, 1] + 0.5)
+            if 0 <= col < width and 0 <= row < height:
+                img[row, col] = value
+        for s in range(n_segments):
+            i, j = a + s, a + s + 1 if a + s + 1 < b else a
+            x0, y0, x1, y1 = points[i, 0], points[i, 1], points[j, 0], points[j, 1]
+            dx, dy = x1 - x0, y1 - y0
+            if abs(dx) >= abs(dy):  # one pixel per column
+                if dx < 0:
+                    x0, y0, x1, y1, dx, dy = x1, y1, x0, y0, -dx, -dy
+                slope = dy / dx if dx != 0 else 0.0
+                c0 = max(math.floor(min(max(x0 + 0.5, -1.0), width)), 0)
+                c1 = math.floor(min(max(x1 + 0.5, -1.0), width - 0.5))
+                for col in range(c0, c1 + 1):
+                    row = math.floor(min(max(y0 + (col - x0) * slope + 0.5, -1.0), height))
+                    if 0 <= row < height:
+                        img[row, col] = value
+            else:  # one pixel per row
+                if dy < 0:
+                    x0, y0, x1, y1, dx, dy = x1, y1, x0, y0, -dx, -dy
+                slope = dx / dy
+                r0 = max(math.floor(min(max(y0 + 0.5, -1.0), height)), 0)
+                r1 = math.floor(min(max(y1 + 0.5, -1.0), height - 0.5))
+                for row in range(r0, r1 + 1):
+                    col = math.floor(min(max(x0 + (row - y0) * slope + 0.5, -1.0), width))
+                    if 0 <= col < width:
+                        img[row, col] = value
+
+
 def simplify_polylines(
     points: np.ndarray, offsets: np.ndarray, tolerance: float
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -332,4 +416,8 @@ _KERNELS = {
         "void(uint8[:, :, :], float64[:, :, ::1], int64[::1], uint8)",
     ),
     "simplify": (_simplify_loop, "void(float64[:, ::1], int64[::1], float64, boolean[::1])"),
+    "polylines": (
+        _draw_polylines_loop,
+        "void(uint8[:, :], float64[:, ::1], int64[::1], int64[::1], int64[::1], boolean)",
+    ),
 }

@@ -17,8 +17,11 @@ Two styles:
     are resolved by a fixed class order, not by roadgraph id.
 
 The roadgraph is grouped by id once per scene (in the scene model); each target
-transforms all points in one product, culls polylines outside the image and
-hands runs of equal value to OpenCV in one call.
+transforms all points in one pass and culls polylines outside the image. The
+semantic style then draws each channel's polylines in one compiled call
+(:func:`~rasterkit.layers.draw.draw_polylines`: 1-pixel 8-connected lines on the
+sub-pixel geometry); the reference style hands runs of equal colour to OpenCV, as
+the authors' renderer does.
 """
 
 from __future__ import annotations
@@ -31,7 +34,12 @@ import numpy as np
 
 from rasterkit.frame import AgentFrame
 from rasterkit.layers.base import Layer
-from rasterkit.layers.draw import draw_polylines_runs, simplify_polylines, visible_polylines
+from rasterkit.layers.draw import (
+    draw_polylines,
+    draw_polylines_runs,
+    simplify_polylines,
+    visible_polylines,
+)
 from rasterkit.scene import (
     CURRENT,
     TL_GREEN_STATES,
@@ -203,21 +211,39 @@ class RoadmapLayer(Layer):
         return lists
 
     def render(self, prepared: PreparedMap, frame: AgentFrame, out: np.ndarray) -> None:
-        shift = frame.geometry.subpixel_bits
         if len(prepared.points):
-            fixed = frame.to_fixed(prepared.points)
-            visible = visible_polylines(fixed, prepared.offsets, frame.pixel_bounds_fixed())
-            for dl in prepared.draw_lists:
-                order = dl.order[visible[dl.order]]
-                # All-channel colours are drawn once into an HWC scratch image.
-                img = out[dl.channel] if dl.channel is not None else out.transpose(1, 2, 0).copy()
-                draw_polylines_runs(
-                    img, fixed, prepared.offset_list, order, dl.values, dl.closed, shift
-                )
-                if dl.channel is None:
-                    out[:] = img.transpose(2, 0, 1)
+            if self.params.style == "semantic":
+                self._draw_semantic(prepared, frame, out)
+            else:
+                self._draw_reference(prepared, frame, out)
         if len(prepared.disks):
+            shift = frame.geometry.subpixel_bits
             g = frame.geometry
             radius = round(self.params.stop_sign_radius * g.pixels_per_metre * (1 << shift))
             for cx, cy in frame.to_fixed(prepared.disks).tolist():
                 cv2.circle(out[2], (cx, cy), radius, prepared.disk_value, -1, cv2.LINE_8, shift)
+
+    @staticmethod
+    def _draw_semantic(prepared: PreparedMap, frame: AgentFrame, out: np.ndarray) -> None:
+        """Every draw list in one compiled call (float pixels)."""
+        pixels = frame.to_pixels(prepared.points)
+        visible = visible_polylines(pixels, prepared.offsets, frame.pixel_bounds())
+        for dl in prepared.draw_lists:
+            order = dl.order[visible[dl.order]]
+            draw_polylines(out[dl.channel], pixels, prepared.offsets, order, dl.values, dl.closed)
+
+    @staticmethod
+    def _draw_reference(prepared: PreparedMap, frame: AgentFrame, out: np.ndarray) -> None:
+        """OpenCV, as the authors draw: fixed-point corners truncated towards zero."""
+        shift = frame.geometry.subpixel_bits
+        fixed = frame.to_fixed(prepared.points)
+        visible = visible_polylines(fixed, prepared.offsets, frame.pixel_bounds_fixed())
+        for dl in prepared.draw_lists:
+            order = dl.order[visible[dl.order]]
+            # All-channel colours are drawn once into an HWC scratch image.
+            img = out[dl.channel] if dl.channel is not None else out.transpose(1, 2, 0).copy()
+            draw_polylines_runs(
+                img, fixed, prepared.offset_list, order, dl.values, dl.closed, shift
+            )
+            if dl.channel is None:
+                out[:] = img.transpose(2, 0, 1)
