@@ -295,36 +295,30 @@ def _draw_polylines_loop(
             if not (math.isfinite(points[i, 0]) and math.isfinite(points[i, 1])):
                 raise ValueError("points must be finite")
         value = np.uint8(values[line])
-        n_segments = b - a - 1 + (1 if closed and b - a > 2 else 0)
         if b - a == 1:  # a single point: its pixel
-            n_segments = 0
             col, row = math.floor(points[a, 0] + 0.5), math.floor(points[a, 1] + 0.5)
             if 0 <= col < width and 0 <= row < height:
                 img[row, col] = value
-        for s in range(n_segments):
+        for s in range(b - a - 1 + (1 if closed and b - a > 2 else 0)):
             i, j = a + s, a + s + 1 if a + s + 1 < b else a
-            x0, y0, x1, y1 = points[i, 0], points[i, 1], points[j, 0], points[j, 1]
-            dx, dy = x1 - x0, y1 - y0
-            if abs(dx) >= abs(dy):  # one pixel per column
-                if dx < 0:
-                    x0, y0, x1, y1, dx, dy = x1, y1, x0, y0, -dx, -dy
-                slope = dy / dx if dx != 0 else 0.0
-                c0 = max(math.floor(min(max(x0 + 0.5, -1.0), width)), 0)
-                c1 = math.floor(min(max(x1 + 0.5, -1.0), width - 0.5))
-                for col in range(c0, c1 + 1):
-                    row = math.floor(min(max(y0 + (col - x0) * slope + 0.5, -1.0), height))
-                    if 0 <= row < height:
-                        img[row, col] = value
-            else:  # one pixel per row
-                if dy < 0:
-                    x0, y0, x1, y1, dx, dy = x1, y1, x0, y0, -dx, -dy
-                slope = dx / dy
-                r0 = max(math.floor(min(max(y0 + 0.5, -1.0), height)), 0)
-                r1 = math.floor(min(max(y1 + 0.5, -1.0), height - 0.5))
-                for row in range(r0, r1 + 1):
-                    col = math.floor(min(max(x0 + (row - y0) * slope + 0.5, -1.0), width))
-                    if 0 <= col < width:
-                        img[row, col] = value
+            # Step along the major axis (u), one pixel per step; v is the minor axis.
+            steep = abs(points[j, 1] - points[i, 1]) > abs(points[j, 0] - points[i, 0])
+            u_axis = 1 if steep else 0
+            u0, v0 = points[i, u_axis], points[i, 1 - u_axis]
+            u1, v1 = points[j, u_axis], points[j, 1 - u_axis]
+            if u1 < u0:
+                u0, v0, u1, v1 = u1, v1, u0, v0
+            slope = (v1 - v0) / (u1 - u0) if u1 != u0 else 0.0
+            u_size, v_size = (height, width) if steep else (width, height)
+            first = max(math.floor(min(max(u0 + 0.5, -1.0), u_size)), 0)
+            last = math.floor(min(max(u1 + 0.5, -1.0), u_size - 0.5))
+            for u in range(first, last + 1):
+                v = math.floor(min(max(v0 + (u - u0) * slope + 0.5, -1.0), v_size))
+                if 0 <= v < v_size:
+                    if steep:
+                        img[u, v] = value
+                    else:
+                        img[v, u] = value
 
 
 def simplify_polylines(
