@@ -21,8 +21,7 @@ from motioncnn_model.evaluate import (
     report_table,
     save_report,
 )
-
-CONTEXT = {"help_option_names": ["-h", "--help"], "max_content_width": 100}
+from rasterkit_cli.common import CONTEXT
 
 _store_option = click.option(
     "--store",

@@ -931,7 +931,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     """``python -m motioncnn_model.train`` / ``torchrun ... -m motioncnn_model.train``:
     the ``motioncnn train`` command (same options, same code), with ``--ddp`` implied
     when torchrun started the process."""
-    from cli.motioncnn_cli import train as train_command
+    from rasterkit_cli.motioncnn import train as train_command
 
     args = list(sys.argv[1:] if argv is None else argv)
     if launched_by_torchrun() and "--ddp" not in args:

@@ -16,7 +16,7 @@ pytestmark = pytest.mark.slow
 
 
 def test_convert_train_predict_evaluate_submit_visualize(tmp_path: Path) -> None:
-    from cli.motioncnn_cli import main as motioncnn
+    from rasterkit_cli.motioncnn import main as motioncnn
     from motioncnn_model.submission import read_submission
 
     store = small_store()  # converted with rasterkit from synthetic WOMD shards

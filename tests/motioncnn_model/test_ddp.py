@@ -31,11 +31,11 @@ dist = pytest.importorskip("torch.distributed")
 
 from test_model_common import small_store, small_val_store  # noqa: E402
 
-from cli.motioncnn_cli import main  # noqa: E402
+from rasterkit_cli.motioncnn import main  # noqa: E402
 from motioncnn_model.checkpoint import load_checkpoint  # noqa: E402
 from motioncnn_model.train import TrainConfig, Trainer  # noqa: E402
 
-REPO = Path(__file__).resolve().parent.parent
+REPO = Path(__file__).resolve().parents[2]
 GLOO = dist.is_available() and dist.is_gloo_available()
 needs_gloo = pytest.mark.skipif(not GLOO, reason="torch.distributed with gloo is unavailable")
 BACKBONE = "test_convnext"  # a tiny timm ConvNeXt: LayerNorm, no batch norm

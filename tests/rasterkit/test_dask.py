@@ -15,7 +15,7 @@ import pytest
 from click.testing import CliRunner
 
 import rasterkit.convert as rk_convert
-from cli.rasterkit_cli import main as cli
+from rasterkit_cli.rasterkit import main as cli
 from rasterkit.convert import ConvertOptions, ShardError, convert, convert_shard
 from rasterkit.dask_executor import (
     DaskExecutor,

@@ -24,7 +24,7 @@ import rasterkit
 from rasterkit import store as rks
 from rasterkit.errors import StoreError
 
-REPO = Path(__file__).resolve().parent.parent
+REPO = Path(__file__).resolve().parents[2]
 C, H, W = 25, 20, 16  # small rasters keep the tests fast; W != H catches axis mix-ups
 SHARD = 8  # small shards: several shards per part and a partial last shard
 SPEC = {

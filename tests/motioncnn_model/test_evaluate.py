@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from cli.motioncnn_tools import evaluate_command
+from rasterkit_cli.motioncnn_tools import evaluate_command
 from motioncnn_model.evaluate import (
     PredictionMismatchError,
     Predictions,
@@ -38,7 +38,7 @@ STEPS = [sc.measurement_step for sc in MetricsConfig().step_configurations]
 
 def convert_store(tmp_path_factory: pytest.TempPathFactory, name: str, args: list[str]) -> Path:
     """Convert once per test session (shared by the test modules) and return the path."""
-    from cli.rasterkit_cli import main as rasterkit
+    from rasterkit_cli.rasterkit import main as rasterkit
 
     path = tmp_path_factory.getbasetemp() / name
     if not (path / "zarr.json").exists():

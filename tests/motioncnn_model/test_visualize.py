@@ -8,7 +8,7 @@ import pytest
 from click.testing import CliRunner
 from test_evaluate import example_store, rotation
 
-from cli.motioncnn_tools import visualize_command
+from rasterkit_cli.motioncnn_tools import visualize_command
 from motioncnn_model.visualize import (
     GT_COLOUR,
     RASTER_ORIGIN,

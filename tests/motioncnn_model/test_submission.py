@@ -11,7 +11,7 @@ from click.testing import CliRunner
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory, text_format
 from test_evaluate import example_store, predictions_from_store, shuffled
 
-from cli.motioncnn_tools import submit_command
+from rasterkit_cli.motioncnn_tools import submit_command
 from motioncnn_model import submission as sub
 from motioncnn_model.evaluate import subsample_2hz
 

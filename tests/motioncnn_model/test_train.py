@@ -19,7 +19,7 @@ torch = pytest.importorskip("torch")
 
 from test_model_common import real_store, small_store, small_val_store  # noqa: E402
 
-from cli.motioncnn_cli import main  # noqa: E402
+from rasterkit_cli.motioncnn import main  # noqa: E402
 from motioncnn_model.checkpoint import (  # noqa: E402
     atomic_link,
     atomic_save,
@@ -29,7 +29,7 @@ from motioncnn_model.checkpoint import (  # noqa: E402
 )
 from motioncnn_model.train import TrainConfig, Trainer  # noqa: E402
 
-REPO = Path(__file__).resolve().parent.parent
+REPO = Path(__file__).resolve().parents[2]
 
 
 def config(out: Path, **kw: Any) -> TrainConfig:
@@ -92,7 +92,7 @@ def test_resume_after_kill_equals_uninterrupted(tmp_path: Path) -> None:
     # Resume N/2 more in a fresh process, through the CLI, options from config.json.
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     proc = subprocess.run(
-        [sys.executable, "-m", "cli.motioncnn_cli", "train", "--out", str(killed), "--resume"],
+        [sys.executable, "-m", "rasterkit_cli.motioncnn", "train", "--out", str(killed), "--resume"],
         cwd=REPO,
         env=env,
         capture_output=True,

@@ -13,12 +13,11 @@ import click
 
 from rasterkit.errors import RasterkitError
 from rasterkit.executors import single_thread_environment
+from rasterkit_cli.common import CONTEXT
 
 # One process per core: numerical thread pools would only busy-wait. The commands
 # import numpy lazily, so this runs first.
 single_thread_environment()
-
-CONTEXT = {"help_option_names": ["-h", "--help"], "max_content_width": 100}
 
 
 @click.group(context_settings=CONTEXT)

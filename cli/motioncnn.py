@@ -19,9 +19,9 @@ from typing import Any, TypeVar
 import click
 from click.core import ParameterSource
 
-from cli.motioncnn_tools import COMMANDS
+from rasterkit_cli.common import CONTEXT
+from rasterkit_cli.motioncnn_tools import COMMANDS
 
-CONTEXT = {"help_option_names": ["-h", "--help"], "max_content_width": 100}
 F = TypeVar("F", bound=Callable[..., Any])
 
 

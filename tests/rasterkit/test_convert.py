@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from cli.rasterkit_cli import main as cli
+from rasterkit_cli.rasterkit import main as cli
 from rasterkit.convert import ConvertOptions, ShardError, convert
 from rasterkit.errors import LayerError, StoreError
 from rasterkit.layers import available_layers, build_layer, register_layer
@@ -22,7 +22,7 @@ from rasterkit.store import open_store
 from rasterkit.womd import corrupt_shard, write_example_dataset
 
 TESTS = Path(__file__).resolve().parent
-REPO = TESTS.parent
+REPO = TESTS.parents[1]
 
 
 @pytest.fixture(scope="module")
@@ -121,7 +121,7 @@ def test_kill_minus_nine_then_resume_gives_the_same_store(tmp_path):
     src = write_example_dataset(tmp_path / "in", n_shards=4, scenarios_per_shard=4, seed=3)
     convert(src, str(tmp_path / "clean.zarr"), _options())
     out = tmp_path / "killed.zarr"
-    cmd = [sys.executable, "-m", "cli.rasterkit_cli", "convert", *src, str(out), "-j", "1", "-q"]
+    cmd = [sys.executable, "-m", "rasterkit_cli.rasterkit", "convert", *src, str(out), "-j", "1", "-q"]
     proc = subprocess.Popen(cmd, cwd=REPO)
     first = out / "parts" / "00000" / "_COMPLETE"
     deadline = time.time() + 120
