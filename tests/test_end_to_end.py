@@ -10,16 +10,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from test_model_common import small_store
 
 pytestmark = pytest.mark.slow
 
 
-def test_convert_train_predict_evaluate_submit_visualize(tmp_path: Path) -> None:
-    from rasterkit_cli.motioncnn import main as motioncnn
+def test_convert_train_predict_evaluate_submit_visualize(small_store, tmp_path: Path) -> None:
     from motioncnn_model.submission import read_submission
+    from rasterkit_cli.motioncnn import main as motioncnn
 
-    store = small_store()  # converted with rasterkit from synthetic WOMD shards
+    store = small_store  # converted with rasterkit from synthetic WOMD shards
     runner = CliRunner()
     run = tmp_path / "run"
     args = ["train", "--train", store, "--val", store, "--out", str(run)]

@@ -9,7 +9,6 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from test_model_common import full_store, small_store, small_val_store  # noqa: E402
 
 from motioncnn_model.data import (  # noqa: E402
     BatchLoader,
@@ -78,10 +77,10 @@ def test_sampler_rank_split(drop_last: bool) -> None:
 # ------------------------------------------------------------------------- dataset
 
 
-def test_dataset_items_and_concatenation() -> None:
-    ds = MotionDataset([small_store(), small_val_store()])
-    n0 = len(open_store(small_store()))
-    assert len(ds) == n0 + len(open_store(small_val_store()))
+def test_dataset_items_and_concatenation(small_store, small_val_store) -> None:
+    ds = MotionDataset([small_store, small_val_store])
+    n0 = len(open_store(small_store))
+    assert len(ds) == n0 + len(open_store(small_val_store))
     for pos in (0, n0 - 1, n0, len(ds) - 1):
         item = ds[pos]
         assert item["raster"].dtype == torch.uint8 and item["raster"].shape == (25, 64, 64)
@@ -97,8 +96,8 @@ def test_dataset_items_and_concatenation() -> None:
     assert batch["index"].tolist() == [0, 1, 2, 3, 4]
 
 
-def test_split_subsample_deterministic_and_disjoint() -> None:
-    ds = MotionDataset([small_store(), small_val_store()])
+def test_split_subsample_deterministic_and_disjoint(small_store, small_val_store) -> None:
+    ds = MotionDataset([small_store, small_val_store])
     a, b, c = ds.split([0.6, 0.3, 0.1], seed=5)
     assert [x.indices.tolist() for x in (a, b, c)] == [
         x.indices.tolist() for x in ds.split([0.6, 0.3, 0.1], seed=5)
@@ -126,8 +125,8 @@ def test_split_subsample_deterministic_and_disjoint() -> None:
     ("transport", "workers"),
     [("compressed", 0), ("compressed", 2), ("packed", 1), ("raw", 0)],
 )
-def test_loader_batches_equal_direct_reads(transport: str, workers: int) -> None:
-    ds = MotionDataset(full_store())
+def test_loader_batches_equal_direct_reads(full_store, transport: str, workers: int) -> None:
+    ds = MotionDataset(full_store)
     sampler = EpochBatchSampler(len(ds), 12, seed=7, drop_last=False)
     sampler.set_epoch(1)
     loader = BatchLoader(
@@ -146,14 +145,14 @@ def test_loader_batches_equal_direct_reads(transport: str, workers: int) -> None
         assert np.array_equal(b["future_valid"].numpy(), ref["future_valid"])
 
 
-def test_loader_auto_uses_compressed_chunks_for_local_stores() -> None:
-    ds = MotionDataset(small_store())
+def test_loader_auto_uses_compressed_chunks_for_local_stores(small_store) -> None:
+    ds = MotionDataset(small_store)
     loader = BatchLoader(ds, EpochBatchSampler(len(ds), 4), device="cpu")
     assert loader.transport == "compressed"
 
 
-def test_loader_normalize_transpose_and_subset_indices() -> None:
-    ds = MotionDataset([small_store(), small_val_store()]).subsample(0.5, seed=1)
+def test_loader_normalize_transpose_and_subset_indices(small_store, small_val_store) -> None:
+    ds = MotionDataset([small_store, small_val_store]).subsample(0.5, seed=1)
     sampler = EpochBatchSampler(len(ds), 5, seed=2, drop_last=True)
     raw = list(BatchLoader(ds, sampler, device="cpu", normalize=False))
     f = list(BatchLoader(ds, sampler, device="cpu", transpose_hw=True, background=False))
@@ -165,8 +164,8 @@ def test_loader_normalize_transpose_and_subset_indices() -> None:
         assert set(r["index"].tolist()) <= set(ds.indices.tolist())
 
 
-def test_loader_mirror_augmentation() -> None:
-    ds = MotionDataset(small_store())
+def test_loader_mirror_augmentation(small_store) -> None:
+    ds = MotionDataset(small_store)
     sampler = EpochBatchSampler(len(ds), 8, seed=0)
     plain = list(BatchLoader(ds, sampler, device="cpu", normalize=False))
     runs = [
@@ -188,8 +187,8 @@ def test_loader_mirror_augmentation() -> None:
     assert not all(torch.equal(a["raster"], b["raster"]) for a, b in zip(runs[0], runs[2]))
 
 
-def test_mirror_flips_depend_on_the_sample_not_on_batching_or_rank() -> None:
-    ds = MotionDataset(small_store())
+def test_mirror_flips_depend_on_the_sample_not_on_batching_or_rank(small_store) -> None:
+    ds = MotionDataset(small_store)
 
     def flips(batch_size: int, rank: int = 0, world_size: int = 1) -> dict[int, bool]:
         sampler = EpochBatchSampler(
@@ -223,8 +222,8 @@ def test_pack_masks_lossless_for_any_values() -> None:
     assert np.array_equal(_unpack_torch(packed, torch.device("cpu")).numpy(), raster)
 
 
-def test_workers_get_no_fields_or_handles() -> None:
-    ds = MotionDataset(small_store())
+def test_workers_get_no_fields_or_handles(small_store) -> None:
+    ds = MotionDataset(small_store)
     loader = BatchLoader(ds, EpochBatchSampler(len(ds), 4), device="cpu", num_workers=1)
     blob = pickle.dumps(loader._source)  # what a spawned worker receives
     assert len(blob) < 200_000

@@ -29,11 +29,10 @@ import pytest
 torch = pytest.importorskip("torch")
 dist = pytest.importorskip("torch.distributed")
 
-from test_model_common import small_store, small_val_store  # noqa: E402
 
-from rasterkit_cli.motioncnn import main  # noqa: E402
 from motioncnn_model.checkpoint import load_checkpoint  # noqa: E402
 from motioncnn_model.train import TrainConfig, Trainer  # noqa: E402
+from rasterkit_cli.motioncnn import main  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[2]
 GLOO = dist.is_available() and dist.is_gloo_available()
@@ -44,24 +43,30 @@ STEPS = 6  # 42 samples / global batch 8 = 5 steps per epoch: crosses an epoch b
 TIMEOUT = 180  # s per launch (a run takes ~10 s); ranks out of step would hang instead
 
 
-def options(out: Path, **kw: Any) -> dict[str, Any]:
-    """The run's options, as TrainConfig fields."""
-    base: dict[str, Any] = {
-        "train": [small_store()],
-        "val": [small_val_store()],
-        "out": str(out),
-        "backbone": BACKBONE,
-        "batch_size": BATCH,
-        "steps": STEPS,
-        "val_every": 3,
-        "checkpoint_every": 0,
-        "log_every": 1,
-        "workers": 0,
-        "device": "cpu",
-        "tensorboard": False,
-    }
-    base.update(kw)
-    return base
+@pytest.fixture(scope="session")
+def options(small_store: str, small_val_store: str) -> Any:
+    """The run's options as TrainConfig fields, as a factory (out, **overrides)."""
+
+    def options(out: Path, **kw: Any) -> dict[str, Any]:
+        """The run's options, as TrainConfig fields."""
+        base: dict[str, Any] = {
+            "train": [small_store],
+            "val": [small_val_store],
+            "out": str(out),
+            "backbone": BACKBONE,
+            "batch_size": BATCH,
+            "steps": STEPS,
+            "val_every": 3,
+            "checkpoint_every": 0,
+            "log_every": 1,
+            "workers": 0,
+            "device": "cpu",
+            "tensorboard": False,
+        }
+        base.update(kw)
+        return base
+
+    return options
 
 
 def cli_args(opts: dict[str, Any]) -> list[str]:
@@ -154,7 +159,7 @@ def assert_same_weights(a: dict[str, Any], b: dict[str, Any], atol: float) -> No
 
 
 @pytest.fixture(scope="module")
-def ddp_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def ddp_run(options, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """An uninterrupted 2-process run (B per rank) through torchrun and the CLI."""
     run = tmp_path_factory.mktemp("ddp") / "run"
     proc = torchrun(cli_args(options(run)))
@@ -167,7 +172,9 @@ def ddp_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.mark.slow
 @needs_gloo
-def test_two_ranks_match_one_process_with_the_global_batch(ddp_run: Path, tmp_path: Path) -> None:
+def test_two_ranks_match_one_process_with_the_global_batch(
+    options, ddp_run: Path, tmp_path: Path
+) -> None:
     single = tmp_path / "single"
     summary = Trainer(TrainConfig(**options(single, batch_size=2 * BATCH))).fit()
     assert summary["step"] == STEPS and summary["epoch"] == 1
@@ -252,7 +259,9 @@ def _stop_worker(rank: int, opts: dict[str, Any], port: int) -> None:
 
 @pytest.mark.slow
 @needs_gloo
-def test_stop_on_one_rank_then_resume_equals_uninterrupted(ddp_run: Path, tmp_path: Path) -> None:
+def test_stop_on_one_rank_then_resume_equals_uninterrupted(
+    options, ddp_run: Path, tmp_path: Path
+) -> None:
     import torch.multiprocessing as mp
 
     stopped = tmp_path / "stopped"
@@ -282,7 +291,7 @@ def test_stop_on_one_rank_then_resume_equals_uninterrupted(ddp_run: Path, tmp_pa
 
 @pytest.mark.slow
 @needs_gloo
-def test_sigterm_to_torchrun_stops_and_saves_with_loader_workers(tmp_path: Path) -> None:
+def test_sigterm_to_torchrun_stops_and_saves_with_loader_workers(options, tmp_path: Path) -> None:
     """torchrun forwards SIGTERM to each worker's whole process group: the loader's
     worker processes must survive it so that the ranks can finish the step and save."""
     run = tmp_path / "run"

@@ -8,9 +8,11 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from test_model_common import import_timm  # noqa: E402 - skips without torch/timm
-
-from motioncnn_model.model import MotionCNN, resolve_backbone  # noqa: E402
+from motioncnn_model.model import (  # noqa: E402
+    MotionCNN,
+    import_timm,
+    resolve_backbone,
+)
 
 
 @pytest.mark.parametrize("backbone", ["resnet18", "test_resnet"])

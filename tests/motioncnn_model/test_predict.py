@@ -10,7 +10,6 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from test_model_common import real_store, small_store, small_val_store  # noqa: E402
 
 from motioncnn_model.model import MotionCNN  # noqa: E402
 from motioncnn_model.predict import (  # noqa: E402
@@ -29,8 +28,8 @@ def rotate(points: np.ndarray, angle: float) -> np.ndarray:
     return np.asarray(points, dtype=np.float64) @ r.T
 
 
-def test_predict_world_frame_round_trip(tmp_path: Path) -> None:
-    stores = [small_store(), small_val_store()]
+def test_predict_world_frame_round_trip(small_store, small_val_store, tmp_path: Path) -> None:
+    stores = [small_store, small_val_store]
     torch.manual_seed(0)
     model = MotionCNN("test_resnet", in_channels=25)
     with torch.no_grad():  # spread the outputs so that the rotation matters
@@ -66,9 +65,9 @@ def test_predict_world_frame_round_trip(tmp_path: Path) -> None:
 
 
 @pytest.mark.real
-def test_world_transform_matches_the_stored_ground_truth(real_record: Path) -> None:
+def test_world_transform_matches_the_stored_ground_truth(real_store, real_record: Path) -> None:
     """local_to_world of the stored agent-frame futures gives the scene's world tracks."""
-    store = open_store(real_store(real_record))
+    store = open_store(real_store)
     checked = 0
     for i in range(len(store)):
         sample = store[i]

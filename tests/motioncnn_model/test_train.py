@@ -17,9 +17,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from test_model_common import real_store, small_store, small_val_store  # noqa: E402
 
-from rasterkit_cli.motioncnn import main  # noqa: E402
 from motioncnn_model.checkpoint import (  # noqa: E402
     atomic_link,
     atomic_save,
@@ -28,29 +26,36 @@ from motioncnn_model.checkpoint import (  # noqa: E402
     set_rng_state,
 )
 from motioncnn_model.train import TrainConfig, Trainer  # noqa: E402
+from rasterkit_cli.motioncnn import main  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[2]
 
 
-def config(out: Path, **kw: Any) -> TrainConfig:
-    base: dict[str, Any] = {
-        "train": [small_store()],
-        "out": str(out),
-        "backbone": "test_resnet",  # a tiny timm ResNet (with batch norm)
-        "batch_size": 8,
-        "steps": 8,
-        "val_every": 0,
-        "checkpoint_every": 4,
-        "log_every": 1,
-        "workers": 0,
-        "device": "cpu",
-        "mirror_p": 0.5,
-        "seed": 3,
-        "tensorboard": False,
-        "progress": False,
-    }
-    base.update(kw)
-    return TrainConfig(**base)
+@pytest.fixture(scope="session")
+def config(small_store: str) -> Any:
+    """A TrainConfig for a short CPU run, as a factory (out, **overrides)."""
+
+    def config(out: Path, **kw: Any) -> TrainConfig:
+        base: dict[str, Any] = {
+            "train": [small_store],
+            "out": str(out),
+            "backbone": "test_resnet",  # a tiny timm ResNet (with batch norm)
+            "batch_size": 8,
+            "steps": 8,
+            "val_every": 0,
+            "checkpoint_every": 4,
+            "log_every": 1,
+            "workers": 0,
+            "device": "cpu",
+            "mirror_p": 0.5,
+            "seed": 3,
+            "tensorboard": False,
+            "progress": False,
+        }
+        base.update(kw)
+        return TrainConfig(**base)
+
+    return config
 
 
 def train_losses(run: Path) -> dict[int, float]:
@@ -68,7 +73,7 @@ class Crash(Exception):
 
 
 @pytest.mark.slow
-def test_resume_after_kill_equals_uninterrupted(tmp_path: Path) -> None:
+def test_resume_after_kill_equals_uninterrupted(config, tmp_path: Path) -> None:
     # 42 samples / batch 8 = 5 steps per epoch: the 8 steps cross an epoch boundary.
     whole = tmp_path / "whole"
     summary = Trainer(config(whole)).fit()
@@ -92,7 +97,15 @@ def test_resume_after_kill_equals_uninterrupted(tmp_path: Path) -> None:
     # Resume N/2 more in a fresh process, through the CLI, options from config.json.
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     proc = subprocess.run(
-        [sys.executable, "-m", "rasterkit_cli.motioncnn", "train", "--out", str(killed), "--resume"],
+        [
+            sys.executable,
+            "-m",
+            "rasterkit_cli.motioncnn",
+            "train",
+            "--out",
+            str(killed),
+            "--resume",
+        ],
         cwd=REPO,
         env=env,
         capture_output=True,
@@ -115,7 +128,9 @@ def test_resume_after_kill_equals_uninterrupted(tmp_path: Path) -> None:
     np.testing.assert_allclose([lb[s] for s in la], [la[s] for s in la], rtol=1e-6)
 
 
-def test_fresh_run_after_a_kill_before_any_checkpoint_logs_only_itself(tmp_path: Path) -> None:
+def test_fresh_run_after_a_kill_before_any_checkpoint_logs_only_itself(
+    config, tmp_path: Path
+) -> None:
     out = tmp_path / "run"
     out.mkdir()
     stale = {"kind": "train", "step": 1, "loss": 123.0, "lr": 0.001}
@@ -186,16 +201,16 @@ def test_rng_state_round_trip() -> None:
 
 
 @pytest.mark.slow
-def test_train_cli_end_to_end(tmp_path: Path) -> None:
+def test_train_cli_end_to_end(small_store, small_val_store, tmp_path: Path) -> None:
     from click.testing import CliRunner
 
     run = tmp_path / "run"
     args = [
         "train",
         "--train",
-        small_store(),
+        small_store,
         "--val",
-        small_val_store(),
+        small_val_store,
         "--out",
         str(run),
         "--backbone",
@@ -242,7 +257,7 @@ def test_train_cli_end_to_end(tmp_path: Path) -> None:
         [
             "predict",
             "--store",
-            small_val_store(),
+            small_val_store,
             "--checkpoint",
             str(run / "best.pt"),
             "--out",
@@ -275,7 +290,7 @@ def test_train_cli_end_to_end(tmp_path: Path) -> None:
     assert steps == [1, 2, 3, 4, 5, 6]
 
 
-def test_gpu_recipe_options_run_on_cpu(tmp_path: Path) -> None:
+def test_gpu_recipe_options_run_on_cpu(config, tmp_path: Path) -> None:
     """bf16 autocast and channels-last (the CUDA defaults) also work on a CPU."""
     cfg = config(
         tmp_path / "amp",
@@ -296,8 +311,8 @@ def test_gpu_recipe_options_run_on_cpu(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 @pytest.mark.real
-def test_overfits_real_samples(real_record: Path, tmp_path: Path) -> None:
-    store = real_store(real_record)  # the 8 tracks_to_predict agents of the real scenario
+def test_overfits_real_samples(config, real_store, real_record: Path, tmp_path: Path) -> None:
+    store = real_store  # the 8 tracks_to_predict agents of the real scenario
     cfg = config(
         tmp_path / "overfit",
         train=[store],

@@ -8,7 +8,6 @@ import pytest
 from click.testing import CliRunner
 from test_evaluate import example_store, rotation
 
-from rasterkit_cli.motioncnn_tools import visualize_command
 from motioncnn_model.visualize import (
     GT_COLOUR,
     RASTER_ORIGIN,
@@ -21,6 +20,7 @@ from motioncnn_model.visualize import (
     world_to_agent,
 )
 from rasterkit import viz
+from rasterkit_cli.motioncnn_tools import visualize_command
 
 SCALE = 3
 

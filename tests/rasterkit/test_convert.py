@@ -13,13 +13,13 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from rasterkit_cli.rasterkit import main as cli
 from rasterkit.convert import ConvertOptions, ShardError, convert
 from rasterkit.errors import LayerError, StoreError
 from rasterkit.layers import available_layers, build_layer, register_layer
 from rasterkit.presets import get_preset
 from rasterkit.store import open_store
 from rasterkit.womd import corrupt_shard, write_example_dataset
+from rasterkit_cli.rasterkit import main as cli
 
 TESTS = Path(__file__).resolve().parent
 REPO = TESTS.parents[1]
@@ -121,7 +121,17 @@ def test_kill_minus_nine_then_resume_gives_the_same_store(tmp_path):
     src = write_example_dataset(tmp_path / "in", n_shards=4, scenarios_per_shard=4, seed=3)
     convert(src, str(tmp_path / "clean.zarr"), _options())
     out = tmp_path / "killed.zarr"
-    cmd = [sys.executable, "-m", "rasterkit_cli.rasterkit", "convert", *src, str(out), "-j", "1", "-q"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "rasterkit_cli.rasterkit",
+        "convert",
+        *src,
+        str(out),
+        "-j",
+        "1",
+        "-q",
+    ]
     proc = subprocess.Popen(cmd, cwd=REPO)
     first = out / "parts" / "00000" / "_COMPLETE"
     deadline = time.time() + 120

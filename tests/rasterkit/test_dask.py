@@ -15,7 +15,6 @@ import pytest
 from click.testing import CliRunner
 
 import rasterkit.convert as rk_convert
-from rasterkit_cli.rasterkit import main as cli
 from rasterkit.convert import ConvertOptions, ShardError, convert, convert_shard
 from rasterkit.dask_executor import (
     DaskExecutor,
@@ -27,6 +26,7 @@ from rasterkit.dask_executor import (
 from rasterkit.presets import get_preset
 from rasterkit.store import TMP_PREFIX, open_store
 from rasterkit.womd import corrupt_shard, write_example_dataset
+from rasterkit_cli.rasterkit import main as cli
 
 try:
     import distributed
