@@ -262,13 +262,6 @@ class DaskExecutor(Executor):
         """Whether workers may run on other machines (a scheduler we did not start)."""
         return self.local_workers is None
 
-    def describe(self) -> str:
-        if self.local_workers is not None:
-            return f"a local Dask cluster of {self.local_workers} processes"
-        if self.scheduler_file is not None:
-            return f"the Dask cluster of scheduler file {self.scheduler_file}"
-        return f"the Dask cluster at {self.scheduler}"
-
     @contextlib.contextmanager
     def _client(self) -> Iterator[Any]:
         """A Dask client for one run (and the local cluster it started, if any)."""

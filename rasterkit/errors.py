@@ -35,10 +35,6 @@ class CorruptRecordError(RecordError):
     """The TFRecord framing is broken: bad CRC, truncated length or payload."""
 
 
-class SkippedSample(RasterkitError):
-    """A scene or agent that is skipped (with a counted warning), not a failure."""
-
-
 class StoreError(RasterkitError):
     """A zarr store that is missing, of another format version, or inconsistent."""
 

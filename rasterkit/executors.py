@@ -31,10 +31,6 @@ class Executor(ABC):
     ) -> Iterator[tuple[Any, Any]]:
         """Yield ``(task, result_or_exception)`` for every task, as each finishes."""
 
-    def describe(self) -> str:
-        """A short human description (for logs)."""
-        return type(self).__name__
-
 
 class SerialExecutor(Executor):
     """Runs every task in this process, one after the other (``--workers 1``)."""
@@ -48,9 +44,6 @@ class SerialExecutor(Executor):
             except Exception as exc:
                 outcome = exc
             yield task, outcome
-
-    def describe(self) -> str:
-        return "1 process"
 
 
 class _QueueReporter:
@@ -99,9 +92,6 @@ class ProcessExecutor(Executor):
             raise ValueError("workers must be >= 1")
         self.workers = workers
         self.preload = preload
-
-    def describe(self) -> str:
-        return f"{self.workers} local processes"
 
     def run(
         self, fn: TaskFn, tasks: Iterable[Any], on_progress: ProgressFn

@@ -1,4 +1,13 @@
-"""Drawing primitives shared by the built-in layers (OpenCV, fixed-point coordinates)."""
+"""Drawing primitives shared by the built-in layers.
+
+Two kinds: compiled kernels (numba loops on float pixel coordinates, compiled on
+first use or by :func:`warm_up` and cached on disk) for the default preset's box
+fill (:func:`fill_parallelograms`), map lines (:func:`draw_polylines`) and polyline
+simplification (:func:`simplify_polylines`); and the OpenCV calls on fixed-point
+coordinates that the reference renderer uses (:func:`fill_boxes`,
+:func:`draw_polylines_runs`), with the culling and overlap grouping both need.
+Why the kernels replace OpenCV on the default path: see docs/performance.md.
+"""
 
 from __future__ import annotations
 
@@ -55,7 +64,8 @@ def fill_parallelograms(
     sets every pixel it touches: boxes smaller than a pixel still show, and the
     result is the union of the boxes whatever their order or overlap. Boxes are
     clipped to their own image. A compiled scan-line loop (numba, compiled on first
-    use and cached on disk): about 0.1 us per box against OpenCV ``fillPoly``'s ~1 us.
+    use and cached on disk), much cheaper per box than OpenCV ``fillPoly`` (see
+    docs/performance.md).
     """
     if out.ndim != 3 or out.dtype != np.uint8:
         raise ValueError("out must be a (T, H, W) uint8 array")
@@ -78,7 +88,7 @@ def warm_up() -> None:
 
 @functools.cache
 def _compiled(name: str) -> Callable[..., None]:
-    import numba  # imported on first use: it takes ~0.3 s
+    import numba  # imported on first use: its import is slow
 
     loop, signature = _KERNELS[name]
     # An explicit signature compiles (or loads from the cache) here, not at the first call.
@@ -326,12 +336,12 @@ def simplify_polylines(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Douglas-Peucker simplification of every polyline with 3+ points, once per scene.
 
-    WOMD samples the roadgraph every ~0.5 m, far below a pixel at MotionCNN's scale;
-    a tolerance well under a pixel keeps the drawing and cuts the points ~10-fold.
+    WOMD samples the roadgraph every 0.5 m, far below a pixel at MotionCNN's scale;
+    a tolerance well under a pixel keeps the drawing and cuts most of the points.
     Every dropped point lies within ``tolerance`` of the simplified polyline (distance
     to its segments). Returns new float64 (points, offsets) with the same polylines
-    in the same order. One compiled call for all polylines (numba): ~0.1 ms for a
-    WOMD scene, against ~1.5 ms for OpenCV's ``approxPolyDP`` called per polyline.
+    in the same order. One compiled call for all polylines (numba), far cheaper than
+    OpenCV's ``approxPolyDP`` called per polyline (see docs/performance.md).
     """
     if tolerance <= 0 or len(points) == 0:
         return points, offsets

@@ -16,7 +16,6 @@ from rasterkit.womd.features import (
     detect_version,
     feature_names,
     feature_specs,
-    tf_feature_description,
 )
 from rasterkit.womd.parse import (
     FeatureError,
@@ -37,7 +36,12 @@ from rasterkit.womd.synthetic import (
     write_example_dataset,
     write_shard,
 )
-from rasterkit.womd.tf_reader import iter_tf_records, tf_parse_example, tf_parse_scene
+from rasterkit.womd.tf_reader import (
+    iter_tf_records,
+    tf_feature_description,
+    tf_parse_example,
+    tf_parse_scene,
+)
 from rasterkit.womd.tfrecord import (
     NoInputError,
     TFRecordWriter,

@@ -3,7 +3,8 @@
 Every WOMD feature rasterkit reads is declared here, once, and both parsers use it:
 :func:`rasterkit.womd.parse.parse_example` (our protobuf path) and
 :func:`rasterkit.womd.tf_reader.tf_parse_example` (the TensorFlow reference path, via
-:func:`tf_feature_description`). Shapes follow the official WOMD tf.Example table
+:func:`rasterkit.womd.tf_reader.tf_feature_description`, which turns this table into
+TensorFlow's). Shapes follow the official WOMD tf.Example table
 (e.g. ``state/past/x`` is ``[128, 10]``, ``roadgraph_samples/type`` is ``[N, 1]``,
 ``traffic_light_state/past/state`` is ``[10, 16]``, ``scenario/id`` is ``[1]``).
 
@@ -165,32 +166,6 @@ def feature_specs(version: str = "1.1") -> tuple[FeatureSpec, ...]:
     return tuple(specs)
 
 
-@cache
-def feature_spec_map(version: str = "1.1") -> dict[str, FeatureSpec]:
-    """:func:`feature_specs` keyed by feature name (do not mutate the cached dict)."""
-    return {spec.name: spec for spec in feature_specs(normalize_version(version))}
-
-
 def feature_names(version: str = "1.1") -> list[str]:
     """The names of every feature rasterkit reads."""
     return [spec.name for spec in feature_specs(normalize_version(version))]
-
-
-def tf_feature_description(version: str = "1.1") -> dict[str, Any]:
-    """The same table as ``tf.io.FixedLenFeature`` objects, for ``tf.io.parse_single_example``.
-
-    Imports TensorFlow (only here), so it needs the ``rasterkit[tf]`` extra.
-    """
-    from rasterkit.womd.tf_reader import import_tensorflow
-
-    tf = import_tensorflow()
-    tf_dtype = {"float": tf.float32, "int64": tf.int64, "bytes": tf.string}
-    description: dict[str, Any] = {}
-    for spec in feature_specs(normalize_version(version)):
-        if spec.required:
-            description[spec.name] = tf.io.FixedLenFeature(list(spec.shape), tf_dtype[spec.kind])
-        else:
-            description[spec.name] = tf.io.FixedLenFeature(
-                list(spec.shape), tf_dtype[spec.kind], default_value=spec.default_array()
-            )
-    return description

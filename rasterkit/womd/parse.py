@@ -3,7 +3,7 @@
 :func:`parse_example` decodes a record and converts exactly the features declared
 in :mod:`rasterkit.womd.features` to numpy arrays of the declared shape and dtype; it
 gives bit-for-bit what ``tf.io.parse_single_example`` gives with
-:func:`~rasterkit.womd.features.tf_feature_description`. :func:`scene_from_features`
+:func:`~rasterkit.womd.tf_reader.tf_feature_description`. :func:`scene_from_features`
 turns such a dict (from either parser) into the format-neutral scene model, and
 :func:`parse_scene` does both (converting only :data:`SCENE_FEATURES`).
 

@@ -2,8 +2,8 @@
 
 It is the yardstick the fast path (:mod:`rasterkit.womd.tfrecord` and
 :mod:`rasterkit.womd.parse`) is tested against, with the same feature table
-(:func:`rasterkit.womd.features.tf_feature_description`). TensorFlow is imported
-lazily and only needed here (the ``rasterkit[tf]`` extra).
+(:mod:`rasterkit.womd.features`, as TensorFlow's by :func:`tf_feature_description`).
+TensorFlow is imported lazily and only needed here (the ``rasterkit[tf]`` extra).
 """
 
 from __future__ import annotations
@@ -15,9 +15,15 @@ from typing import Any
 
 import numpy as np
 
-from rasterkit.womd.features import detect_version, normalize_version, tf_feature_description
+from rasterkit.womd.features import detect_version, feature_specs, normalize_version
 
-__all__ = ["import_tensorflow", "iter_tf_records", "tf_parse_example", "tf_parse_scene"]
+__all__ = [
+    "import_tensorflow",
+    "iter_tf_records",
+    "tf_feature_description",
+    "tf_parse_example",
+    "tf_parse_scene",
+]
 
 
 def import_tensorflow() -> ModuleType:
@@ -30,6 +36,24 @@ def import_tensorflow() -> ModuleType:
             f"(or tensorflow-cpu) ({exc})"
         ) from exc
     return tf
+
+
+def tf_feature_description(version: str = "1.1") -> dict[str, Any]:
+    """The feature table as ``tf.io.FixedLenFeature`` objects, for ``tf.io.parse_single_example``.
+
+    Imports TensorFlow, so it needs the ``rasterkit[tf]`` extra.
+    """
+    tf = import_tensorflow()
+    tf_dtype = {"float": tf.float32, "int64": tf.int64, "bytes": tf.string}
+    description: dict[str, Any] = {}
+    for spec in feature_specs(normalize_version(version)):
+        if spec.required:
+            description[spec.name] = tf.io.FixedLenFeature(list(spec.shape), tf_dtype[spec.kind])
+        else:
+            description[spec.name] = tf.io.FixedLenFeature(
+                list(spec.shape), tf_dtype[spec.kind], default_value=spec.default_array()
+            )
+    return description
 
 
 def _tf_detect_version(raw: bytes) -> str:
