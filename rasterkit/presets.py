@@ -2,7 +2,8 @@
 
 A :class:`RasterSpec` is everything that decides what a raster looks like: the
 geometry and the ordered layers with their parameters. Its dict form is stored in
-every store's attributes, so a store can be checked and reproduced.
+every store's attributes, so a store can be checked and reproduced; layer names of
+older stores are read as today's (:meth:`LayerSpec.from_dict`).
 """
 
 from __future__ import annotations
@@ -14,6 +15,15 @@ from typing import Any
 from rasterkit.errors import LayerError
 from rasterkit.frame import Geometry
 from rasterkit.layers.base import Layer, build_layer
+from rasterkit.layers.roadmap import ReferenceRoadmapLayer, RoadmapLayer
+
+#: Layers that older stores record under another name: (name, parameter, value) as
+#: stored -> today's layer name. The stored parameters are dropped with it (the
+#: reference map renderer never used the semantic map's ``stop_sign_radius`` and
+#: ``simplify_tolerance``, which such stores also record).
+LEGACY_LAYERS: dict[tuple[str, str, str], str] = {
+    (RoadmapLayer.name, "style", "reference"): ReferenceRoadmapLayer.name,
+}
 
 
 @dataclass(frozen=True)
@@ -26,6 +36,20 @@ class LayerSpec:
     def build(self) -> Layer:
         """Instantiate the layer."""
         return build_layer(self.layer, self.params)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> LayerSpec:
+        """The layer of one entry of a stored spec's ``layers`` (``{"layer", "params", ...}``).
+
+        Entries of older stores that name a layer differently are read as today's
+        layer (see :data:`LEGACY_LAYERS`): ``{"layer": "roadmap", "params": {"style":
+        "reference", ...}}`` is ``roadmap_reference`` without parameters.
+        """
+        layer, params = d["layer"], dict(d.get("params", {}))
+        for (old, key, value), new in LEGACY_LAYERS.items():
+            if layer == old and params.get(key) == value:
+                return cls(new)
+        return cls(layer, params)
 
 
 @dataclass(frozen=True)
@@ -58,7 +82,7 @@ class RasterSpec:
         g = dict(d["geometry"])
         g["image_size"] = tuple(g["image_size"])
         g["target_pixel"] = tuple(g["target_pixel"])
-        layers = tuple(LayerSpec(x["layer"], dict(x.get("params", {}))) for x in d["layers"])
+        layers = tuple(LayerSpec.from_dict(x) for x in d["layers"])
         return cls(name=d["preset"], geometry=Geometry(**g), layers=layers)
 
     def with_layers(
@@ -103,7 +127,7 @@ PRESETS: dict[str, RasterSpec] = {
         name="motioncnn-reference",
         geometry=MOTIONCNN_GEOMETRY,
         layers=(
-            LayerSpec("roadmap", {"style": "reference"}),
+            LayerSpec("roadmap_reference"),
             LayerSpec("target_history", {"box_size": "current", "min_id": 1, "fill": "opencv"}),
             LayerSpec("other_agents", {"box_size": "current", "min_id": 1, "fill": "opencv"}),
         ),

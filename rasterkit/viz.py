@@ -13,6 +13,9 @@ from typing import Any
 import cv2
 import numpy as np
 
+from rasterkit.layers.roadmap import ReferenceRoadmapLayer, RoadmapLayer
+from rasterkit.presets import LayerSpec
+
 FONT = cv2.FONT_HERSHEY_SIMPLEX
 LABEL_H = 16
 
@@ -35,7 +38,7 @@ def composite(
     if map_idx:
         bg = map_background if map_background is not None else _guess_background(raster, map_idx)
         if [names[i] for i in map_idx] == ["map_r", "map_g", "map_b"]:
-            # Reference style: the three channels are an RGB image.
+            # The reference map layer's three channels are an RGB image.
             rgb = np.stack([raster[i] for i in map_idx], axis=-1)
             ink = (rgb != np.asarray(bg[:3], np.uint8)).any(axis=-1)
             img[ink] = rgb[ink]
@@ -127,11 +130,16 @@ def sample_figure(
 
 
 def map_background(spec: Mapping[str, Any]) -> list[int] | None:
-    """The map channels' background value in a store's raster spec (None: unknown)."""
-    for layer in spec.get("layers", []):
-        if layer.get("name") == "roadmap":
-            style = layer.get("params", {}).get("style")
-            return [255, 255, 255] if style == "reference" else [0, 0, 0]
+    """The map channels' background value in a store's raster spec (None: unknown).
+
+    Older stores' layer names are read as today's (:meth:`LayerSpec.from_dict`).
+    """
+    map_layers = {cls.name: cls for cls in (RoadmapLayer, ReferenceRoadmapLayer)}
+    for entry in spec.get("layers", []):
+        name = LayerSpec.from_dict(entry).layer
+        cls = map_layers.get(name) or map_layers.get(entry.get("name", ""))
+        if cls is not None:
+            return list(cls().background)
     return None
 
 

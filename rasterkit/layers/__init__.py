@@ -10,7 +10,7 @@ from rasterkit.layers.base import (
     load_layer_class,
     register_layer,
 )
-from rasterkit.layers.roadmap import RoadmapLayer, RoadmapParams
+from rasterkit.layers.roadmap import ReferenceRoadmapLayer, RoadmapLayer, RoadmapParams
 
 __all__ = [
     "ENTRY_POINT_GROUP",
@@ -18,6 +18,7 @@ __all__ = [
     "Layer",
     "NoParams",
     "OtherAgentsLayer",
+    "ReferenceRoadmapLayer",
     "RoadmapLayer",
     "RoadmapParams",
     "TargetHistoryLayer",

@@ -1,33 +1,41 @@
-"""The map layer: roadgraph polylines and traffic-light states in 3 channels.
+"""The map layers: roadgraph polylines and traffic-light states in 3 channels.
 
-Two styles:
+Two layers, two renderers of the same data:
 
-``reference``
-    The MotionCNN authors' renderer, quirks included: background 255, one open
-    polyline per roadgraph id drawn in increasing id order, colour
-    ``(linspace(1, 255, 21).astype(uint8)[type], 0, 0)``; lanes named by a valid
-    current traffic light take red (255, 0, 0), yellow (255, 211, 0) or green
-    (0, 255, 0), red winning over yellow over green; unknown states change nothing.
-``semantic`` (default)
+``roadmap`` (:class:`RoadmapLayer`, the default preset's)
     Three channels that carry distinct information on background 0: ``lanes``
     (lane centrelines by lane type), ``boundaries`` (road lines and road edges by
     type) and ``control`` (crosswalks and speed bumps as closed polygons, stop signs
     as filled disks, and lanes under a traffic light at the current step, valued
     by its state with red > yellow > green > unknown). Overlaps inside a channel
     are resolved by a fixed class order, not by roadgraph id.
+``roadmap_reference`` (:class:`ReferenceRoadmapLayer`, the reference preset's)
+    The MotionCNN authors' renderer, quirks included: background 255, one open
+    polyline per roadgraph id drawn in increasing id order, colour
+    ``(linspace(1, 255, 21).astype(uint8)[type], 0, 0)``; lanes named by a valid
+    current traffic light take red (255, 0, 0), yellow (255, 211, 0) or green
+    (0, 255, 0), red winning over yellow over green; unknown states change nothing.
+    Channels ``map_r``, ``map_g``, ``map_b``. It takes no parameters.
 
-The roadgraph is grouped by id once per scene (in the scene model); each target
-transforms all points in one pass and culls polylines outside the image. The
-semantic style then draws each channel's polylines in one compiled call
+Stores written before the two were separate layers name the reference renderer
+``roadmap`` with the parameter ``style=reference``; :meth:`rasterkit.presets.LayerSpec.from_dict`
+reads that as ``roadmap_reference``.
+
+Both share :class:`_MapLayer`: the roadgraph is grouped by id once per scene (in
+the scene model) and turned into draw lists (:meth:`_MapLayer.prepare`); each
+target transforms all points in one pass and culls polylines outside the image.
+The semantic layer then draws each channel's polylines in one compiled call
 (:func:`~rasterkit.layers.draw.draw_polylines`: 1-pixel 8-connected lines on the
-sub-pixel geometry); the reference style hands runs of equal colour to OpenCV, as
+sub-pixel geometry); the reference layer hands runs of equal colour to OpenCV, as
 the authors' renderer does.
 """
 
 from __future__ import annotations
 
+from abc import abstractmethod
+from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Literal
+from typing import ClassVar
 
 import cv2
 import numpy as np
@@ -74,21 +82,25 @@ TL_VALUES = {"unknown": 110, "green": 150, "yellow": 200, "red": 255}
 
 @dataclass(frozen=True)
 class RoadmapParams:
-    """Parameters of the map layer.
+    """Parameters of the semantic map layer (``roadmap``).
 
-    ``style``: ``semantic`` (default) or ``reference`` (the authors' renderer).
-    ``stop_sign_radius``: metres, semantic style only.
+    ``style``: always ``semantic``. Kept so that specs and stores record this layer
+    as they always have; the authors' renderer is its own layer,
+    ``roadmap_reference`` (:class:`ReferenceRoadmapLayer`).
+    ``stop_sign_radius``: metres.
     ``simplify_tolerance``: metres of Douglas-Peucker simplification of polylines
-    before drawing, semantic style only (0 disables; the reference never simplifies).
+    before drawing (0 disables).
     """
 
-    style: Literal["semantic", "reference"] = "semantic"
+    style: str = "semantic"  # a str, so that "reference" gets the message below
     stop_sign_radius: float = 1.5
     simplify_tolerance: float = 0.05
 
     def __post_init__(self) -> None:
-        if self.style not in ("semantic", "reference"):
-            raise ValueError("style must be 'semantic' or 'reference'")
+        if self.style == "reference":
+            raise ValueError("the reference style is its own layer now: roadmap_reference")
+        if self.style != "semantic":
+            raise ValueError("style must be 'semantic'")
         if self.stop_sign_radius < 0:
             raise ValueError("stop_sign_radius must be >= 0")
 
@@ -97,7 +109,7 @@ class RoadmapParams:
 class DrawList:
     """Polylines to draw into one channel (or all three, as colours), in order."""
 
-    channel: int | None  # None: all channels, ``values`` holds (L, 3) colours
+    channel: int | None  # None: all channels (the reference's), ``values`` holds (L, 3) colours
     order: np.ndarray  # polyline indices, drawing order
     values: np.ndarray  # (L,) or (L, 3) value per polyline index (all polylines)
     closed: bool
@@ -143,47 +155,57 @@ def current_light_states(scene: Scene) -> dict[str, set[int]]:
     return out
 
 
-class RoadmapLayer(Layer):
-    """Roadgraph and traffic lights in three channels (see the module docstring)."""
+class _MapLayer(Layer):
+    """What the two map layers share: three channels on one background, the roadgraph
+    as draw lists prepared once per scene, and the per-target culling of polylines."""
 
-    name = "roadmap"
-    Params = RoadmapParams
+    _channels: ClassVar[tuple[str, str, str]]
+    _background: ClassVar[int]
 
     @property
     def channel_names(self) -> tuple[str, ...]:
-        if self.params.style == "reference":
-            return ("map_r", "map_g", "map_b")
-        return ("map_lanes", "map_boundaries", "map_control")
+        return self._channels
 
     @property
     def background(self) -> tuple[int, ...]:
-        return (255, 255, 255) if self.params.style == "reference" else (0, 0, 0)
+        return (self._background,) * 3
+
+    @abstractmethod
+    def prepare(self, scene: Scene) -> PreparedMap:
+        """The scene's map as points, offsets and draw lists (see :class:`PreparedMap`)."""
+
+    @staticmethod
+    def _visible_orders(
+        prepared: PreparedMap, coords: np.ndarray, bounds: tuple
+    ) -> Iterator[tuple[DrawList, np.ndarray]]:
+        """Each draw list with its polylines that meet ``bounds`` (in the units of
+        ``coords``, the target's pixels), in drawing order."""
+        visible = visible_polylines(coords, prepared.offsets, bounds)
+        for dl in prepared.draw_lists:
+            yield dl, dl.order[visible[dl.order]]
+
+
+class RoadmapLayer(_MapLayer):
+    """Roadgraph and traffic lights in three semantic channels (see the module docstring)."""
+
+    name = "roadmap"
+    Params = RoadmapParams
+    _channels = ("map_lanes", "map_boundaries", "map_control")
+    _background = 0
 
     def prepare(self, scene: Scene) -> PreparedMap:
         rg = scene.roadgraph
         points, offsets = rg.xy.astype(np.float64), rg.offsets
-        if self.params.style == "reference":
-            lists, disks, disk_value = self._reference_lists(scene), np.zeros((0, 2)), 0
-        else:
-            lists = self._semantic_lists(scene)
-            stop = np.flatnonzero(rg.types == STOP_SIGN)
-            disks = points[rg.offsets[stop]] if len(points) else np.zeros((0, 2))
-            disk_value = CONTROL_VALUES["stop_sign"]
-            points, offsets = simplify_polylines(points, offsets, self.params.simplify_tolerance)
-        return PreparedMap(points, offsets, offsets.tolist(), tuple(lists), disks, disk_value)
+        lists = self._draw_lists(scene)
+        stop = np.flatnonzero(rg.types == STOP_SIGN)
+        disks = points[rg.offsets[stop]] if len(points) else np.zeros((0, 2))
+        points, offsets = simplify_polylines(points, offsets, self.params.simplify_tolerance)
+        return PreparedMap(
+            points, offsets, offsets.tolist(), tuple(lists), disks, CONTROL_VALUES["stop_sign"]
+        )
 
-    def _reference_lists(self, scene: Scene) -> list[DrawList]:
-        rg = scene.roadgraph
-        colours = np.zeros((len(rg), 3), np.int64)
-        colours[:, 0] = REFERENCE_TYPE_VALUES[np.clip(rg.types, 0, 20)]
-        lights = current_light_states(scene)
-        for name in ("green", "yellow", "red"):  # later colours win
-            hit = np.isin(rg.ids, np.fromiter(lights[name], np.int64))
-            colours[hit] = REFERENCE_TL_COLOURS[name]
-        order = np.flatnonzero(rg.ids >= 0)
-        return [DrawList(None, order, colours, closed=False)]
-
-    def _semantic_lists(self, scene: Scene) -> list[DrawList]:
+    @staticmethod
+    def _draw_lists(scene: Scene) -> list[DrawList]:
         rg = scene.roadgraph
         types = rg.types
         lists = []
@@ -212,10 +234,12 @@ class RoadmapLayer(Layer):
 
     def render(self, prepared: PreparedMap, frame: AgentFrame, out: np.ndarray) -> None:
         if len(prepared.points):
-            if self.params.style == "semantic":
-                self._draw_semantic(prepared, frame, out)
-            else:
-                self._draw_reference(prepared, frame, out)
+            # Each draw list in one compiled call (float pixels).
+            pixels = frame.to_pixels(prepared.points)
+            for dl, order in self._visible_orders(prepared, pixels, frame.pixel_bounds()):
+                draw_polylines(
+                    out[dl.channel], pixels, prepared.offsets, order, dl.values, dl.closed
+                )
         if len(prepared.disks):
             shift = frame.geometry.subpixel_bits
             g = frame.geometry
@@ -223,27 +247,38 @@ class RoadmapLayer(Layer):
             for cx, cy in frame.to_fixed(prepared.disks).tolist():
                 cv2.circle(out[2], (cx, cy), radius, prepared.disk_value, -1, cv2.LINE_8, shift)
 
-    @staticmethod
-    def _draw_semantic(prepared: PreparedMap, frame: AgentFrame, out: np.ndarray) -> None:
-        """Every draw list in one compiled call (float pixels)."""
-        pixels = frame.to_pixels(prepared.points)
-        visible = visible_polylines(pixels, prepared.offsets, frame.pixel_bounds())
-        for dl in prepared.draw_lists:
-            order = dl.order[visible[dl.order]]
-            draw_polylines(out[dl.channel], pixels, prepared.offsets, order, dl.values, dl.closed)
 
-    @staticmethod
-    def _draw_reference(prepared: PreparedMap, frame: AgentFrame, out: np.ndarray) -> None:
+class ReferenceRoadmapLayer(_MapLayer):
+    """The authors' map renderer: one RGB colour per polyline on white (see the module
+    docstring). No parameters: the reference never simplifies and has no stop signs."""
+
+    name = "roadmap_reference"
+    _channels = ("map_r", "map_g", "map_b")
+    _background = 255
+
+    def prepare(self, scene: Scene) -> PreparedMap:
+        rg = scene.roadgraph
+        colours = np.zeros((len(rg), 3), np.int64)
+        colours[:, 0] = REFERENCE_TYPE_VALUES[np.clip(rg.types, 0, 20)]
+        lights = current_light_states(scene)
+        for name in ("green", "yellow", "red"):  # later colours win
+            hit = np.isin(rg.ids, np.fromiter(lights[name], np.int64))
+            colours[hit] = REFERENCE_TL_COLOURS[name]
+        order = np.flatnonzero(rg.ids >= 0)
+        lists = (DrawList(None, order, colours, closed=False),)
+        return PreparedMap(
+            rg.xy.astype(np.float64), rg.offsets, rg.offsets.tolist(), lists, np.zeros((0, 2)), 0
+        )
+
+    def render(self, prepared: PreparedMap, frame: AgentFrame, out: np.ndarray) -> None:
         """OpenCV, as the authors draw: fixed-point corners truncated towards zero."""
+        if not len(prepared.points):
+            return
         shift = frame.geometry.subpixel_bits
         fixed = frame.to_fixed(prepared.points)
-        visible = visible_polylines(fixed, prepared.offsets, frame.pixel_bounds_fixed())
-        for dl in prepared.draw_lists:
-            order = dl.order[visible[dl.order]]
-            # All-channel colours are drawn once into an HWC scratch image.
-            img = out[dl.channel] if dl.channel is not None else out.transpose(1, 2, 0).copy()
+        img = out.transpose(1, 2, 0).copy()  # the colours go into an HWC scratch image
+        for dl, order in self._visible_orders(prepared, fixed, frame.pixel_bounds_fixed()):
             draw_polylines_runs(
                 img, fixed, prepared.offset_list, order, dl.values, dl.closed, shift
             )
-            if dl.channel is None:
-                out[:] = img.transpose(2, 0, 1)
+        out[:] = img.transpose(2, 0, 1)

@@ -271,12 +271,13 @@ def test_cli_layers_params_and_errors(shards, tmp_path):
     runner = CliRunner()
     out = tmp_path / "c.zarr"
     args = ["convert", shards[0], str(out), "-j", "1", "--limit", "1", "-q"]
-    r = runner.invoke(
-        cli, [*args, "--layers", "roadmap,target_history", "--param", "roadmap.style=reference"]
-    )
+    r = runner.invoke(cli, [*args, "--layers", "roadmap_reference,target_history"])
     assert r.exit_code == 0, r.output
     store = open_store(str(out))
     assert store.channel_names[:3] == ["map_r", "map_g", "map_b"] and len(store.channel_names) == 14
+    assert store.attrs["raster"]["layers"][0]["class"].endswith(":ReferenceRoadmapLayer")
+    r = runner.invoke(cli, [*args, "--overwrite", "--param", "roadmap.style=reference"])
+    assert r.exit_code == 1 and "roadmap_reference" in r.output
     r = runner.invoke(cli, [*args, "--overwrite", "--layers", "nope"])
     assert r.exit_code == 1 and "unknown layer 'nope'" in r.output
     r = runner.invoke(cli, [*args, "--overwrite", "--param", "roadmap=1"])

@@ -10,9 +10,16 @@ import numpy as np
 import pytest
 import shapely
 
+from rasterkit.errors import LayerError
 from rasterkit.frame import AgentFrame, Geometry
-from rasterkit.layers import OtherAgentsLayer, RoadmapLayer, TargetHistoryLayer
-from rasterkit.presets import get_preset
+from rasterkit.layers import (
+    OtherAgentsLayer,
+    ReferenceRoadmapLayer,
+    RoadmapLayer,
+    TargetHistoryLayer,
+    build_layer,
+)
+from rasterkit.presets import LayerSpec, RasterSpec, get_preset
 from rasterkit.rasterize import Rasterizer
 from rasterkit.scene import CURRENT, N_STEPS, Agents, Roadgraph, Scene, TrafficLights
 
@@ -246,7 +253,7 @@ def _row(metres_left):
 
 
 def test_reference_map_colours():
-    out = _render(RoadmapLayer(style="reference"), _map_scene())
+    out = _render(ReferenceRoadmapLayer(), _map_scene())
     lane_value = int(np.uint8(1 + 2 * 254 / 20))  # linspace(1, 255, 21)[2] as uint8
     line_value = int(np.uint8(1 + 7 * 254 / 20))
     lane = out[:, _row(5)]
@@ -265,11 +272,11 @@ def test_reference_map_colours():
 
 
 def test_reference_traffic_light_priority():
-    out = _render(RoadmapLayer(style="reference"), _map_scene(lights=[(10, 6), (10, 4)]))
+    out = _render(ReferenceRoadmapLayer(), _map_scene(lights=[(10, 6), (10, 4)]))
     lane = out[:, _row(5)]
     drawn = (lane != 255).any(axis=0)
     assert (lane[:, drawn].T == (255, 0, 0)).all()  # red wins over green
-    out = _render(RoadmapLayer(style="reference"), _map_scene(lights=[(10, 6), (10, 0)]))
+    out = _render(ReferenceRoadmapLayer(), _map_scene(lights=[(10, 6), (10, 0)]))
     lane = out[:, _row(5)]
     drawn = (lane != 255).any(axis=0)
     assert (lane[:, drawn].T == (0, 255, 0)).all()  # unknown state changes nothing
@@ -293,9 +300,57 @@ def test_semantic_map_separates_information():
 
 def test_empty_roadgraph_leaves_background():
     sc = scene(agents([(0.0, 0.0)]))
-    for style, bg in (("semantic", 0), ("reference", 255)):
-        out = _render(RoadmapLayer(style=style), sc)
+    for layer, bg in ((RoadmapLayer(), 0), (ReferenceRoadmapLayer(), 255)):
+        out = _render(layer, sc)
         assert (out == bg).all()
+
+
+def test_the_two_map_layers_name_their_channels_and_background():
+    semantic, reference = build_layer("roadmap"), build_layer("roadmap_reference")
+    assert type(semantic) is RoadmapLayer and type(reference) is ReferenceRoadmapLayer
+    assert semantic.channel_names == ("map_lanes", "map_boundaries", "map_control")
+    assert reference.channel_names == ("map_r", "map_g", "map_b")
+    assert (semantic.background, reference.background) == ((0, 0, 0), (255, 255, 255))
+    assert reference.config()["params"] == {}  # the reference renderer takes none
+    with pytest.raises(LayerError, match="no parameter 'simplify_tolerance'"):
+        build_layer("roadmap_reference", {"simplify_tolerance": "0.1"})
+    # The reference renderer is no longer a style of the semantic layer.
+    with pytest.raises(ValueError, match="roadmap_reference"):
+        RoadmapLayer(style="reference")
+
+
+def test_older_specs_read_the_reference_style_as_the_reference_layer():
+    """Stores written before roadmap_reference existed record the authors' map as the
+    roadmap layer with style=reference; reading such a spec builds the new layer."""
+    old_entry = {
+        "layer": "roadmap",
+        "name": "roadmap",
+        "class": "rasterkit.layers.roadmap:RoadmapLayer",
+        "channels": ["map_r", "map_g", "map_b"],
+        "params": {"style": "reference", "stop_sign_radius": 1.5, "simplify_tolerance": 0.05},
+    }
+    assert LayerSpec.from_dict(old_entry) == LayerSpec("roadmap_reference")
+    semantic_entry = {**old_entry, "params": {**old_entry["params"], "style": "semantic"}}
+    assert LayerSpec.from_dict(semantic_entry) == LayerSpec("roadmap", semantic_entry["params"])
+    # A whole spec as an older motioncnn-reference store records it.
+    today = get_preset("motioncnn-reference").to_dict()
+    stored = {**today, "layers": [old_entry, *today["layers"][1:]]}
+    spec = RasterSpec.from_dict(stored)
+    assert spec.layers[0] == LayerSpec("roadmap_reference")
+    assert type(spec.build_layers()[0]) is ReferenceRoadmapLayer
+    assert spec.to_dict() == today
+
+
+def test_pictures_know_the_map_background_of_old_and_new_specs():
+    from rasterkit.viz import map_background
+
+    reference = get_preset("motioncnn-reference").to_dict()
+    assert map_background(reference) == [255, 255, 255]
+    assert map_background(get_preset("motioncnn").to_dict()) == [0, 0, 0]
+    old = {**reference["layers"][0], "layer": "roadmap", "name": "roadmap"}
+    old["params"] = {"style": "reference"}
+    assert map_background({"layers": [old]}) == [255, 255, 255]
+    assert map_background({"layers": []}) is None
 
 
 def test_layer_parameters_are_validated():
