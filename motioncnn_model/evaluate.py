@@ -206,25 +206,6 @@ class Predictions:
                 f"predictions, e.g. {dups[:_SHOW]}"
             )
 
-    def to_dict(self) -> dict[str, np.ndarray]:
-        """The predictions as a plain dict of arrays (extras included), as saved in an npz."""
-        out = {
-            "confidences": self.confidences,
-            "trajectories_world": self.trajectories_world,
-            "object_id": self.object_id,
-            "scenario_id": self.scenario_id,
-        }
-        if self.trajectories is not None:
-            out["trajectories"] = self.trajectories
-        if self.agent_type is not None:
-            out["agent_type"] = self.agent_type
-        out.update(self.extras)
-        return out
-
-    def save(self, path: str | os.PathLike[str]) -> None:
-        """Write the predictions to an ``.npz`` file (uncompressed, no pickles)."""
-        np.savez(os.fspath(path), **self.to_dict())
-
 
 def subsample_2hz(trajectories: np.ndarray) -> np.ndarray:
     """The 16 points at 2 Hz (t = 0.5, 1.0, ..., 8.0 s) of 10 Hz futures ``[..., 80, 2]``.

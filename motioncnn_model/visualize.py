@@ -103,6 +103,86 @@ def _min_errors(
     return ade, fde
 
 
+def _draw_raster(
+    sample: Mapping[str, Any],
+    channel_names: Sequence[str],
+    spec: Mapping[str, Any],
+    traj: np.ndarray,
+    order: np.ndarray,
+    scale: int,
+    show_ground_truth: bool,
+) -> np.ndarray:
+    """The enlarged colour composite with the ground truth and the modes (the best on top)."""
+    geometry = spec["geometry"]
+    raster = np.asarray(sample["raster"])
+    comp = viz.composite(raster, channel_names, viz.map_background(spec))
+    big = cv2.resize(comp, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
+    thickness = max(2, scale)
+    if show_ground_truth:
+        viz.draw_trajectory(
+            big,
+            np.asarray(sample["future_xy"]),
+            np.asarray(sample["future_valid"]),
+            geometry,
+            colour=GT_COLOUR,
+            thickness=thickness + 1,
+            scale=scale,
+        )
+    all_valid = np.ones(traj.shape[1], dtype=bool)
+    for k in order[::-1].tolist():  # least confident drawn first, the best on top
+        viz.draw_trajectory(
+            big,
+            traj[k],
+            all_valid,
+            geometry,
+            colour=mode_colour(k),
+            thickness=thickness,
+            scale=scale,
+        )
+    return big
+
+
+def _draw_title(fig: np.ndarray, sample: Mapping[str, Any], traj: np.ndarray) -> None:
+    """The sample's ids and type and, with its ground truth, the modes' minADE / minFDE."""
+    title = (
+        f"scenario {sample.get('scenario_id', '?')}  object {sample.get('object_id', '?')}"
+        f"  {_type_name(sample.get('agent_type', '?'))}"
+    )
+    cv2.putText(fig, title, (_MARGIN, 16), _FONT, 0.5, _TEXT, 1, cv2.LINE_AA)
+    errors = None
+    if "future_xy" in sample and "future_valid" in sample:
+        errors = _min_errors(traj, np.asarray(sample["future_xy"]), sample["future_valid"])
+    if errors is not None:
+        ade, fde = errors
+        fde_text = "n/a" if math.isnan(fde) else f"{fde:.2f} m"
+        cv2.putText(
+            fig,
+            f"minADE {ade:.2f} m  minFDE {fde_text}  (2 Hz, 8 s)",
+            (_MARGIN, 33),
+            _FONT,
+            0.42,
+            _TEXT,
+            1,
+            cv2.LINE_AA,
+        )
+
+
+def _draw_legend(
+    fig: np.ndarray, x0: int, conf: np.ndarray, order: np.ndarray, show_ground_truth: bool
+) -> None:
+    """The legend panel from column ``x0``: one line per mode (most confident first)."""
+    y = _TITLE_H + 14
+    cv2.putText(fig, "mode  confidence", (x0, y), _FONT, 0.45, _TEXT, 1, cv2.LINE_AA)
+    for k in order.tolist():
+        y += 22
+        cv2.line(fig, (x0, y - 5), (x0 + 26, y - 5), mode_colour(k), 3, cv2.LINE_AA)
+        cv2.putText(fig, f"{k}  {conf[k]:.3f}", (x0 + 34, y), _FONT, 0.45, _TEXT, 1, cv2.LINE_AA)
+    if show_ground_truth:
+        y += 26
+        cv2.line(fig, (x0, y - 5), (x0 + 26, y - 5), GT_COLOUR, 4, cv2.LINE_AA)
+        cv2.putText(fig, "ground truth", (x0 + 34, y), _FONT, 0.45, _TEXT, 1, cv2.LINE_AA)
+
+
 def prediction_figure(
     sample: Mapping[str, Any],
     channel_names: Sequence[str],
@@ -133,69 +213,14 @@ def prediction_figure(
     conf = np.asarray(confidences, dtype=np.float64).reshape(-1)
     if traj.ndim != 3 or traj.shape[0] != conf.shape[0] or traj.shape[2] != 2:
         raise ValueError(f"trajectories {traj.shape} and confidences {conf.shape} do not fit")
-    geometry = spec["geometry"]
-    raster = np.asarray(sample["raster"])
-    comp = viz.composite(raster, channel_names, viz.map_background(spec))
-    big = cv2.resize(comp, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
-    thickness = max(2, scale)
-    if show_ground_truth:
-        viz.draw_trajectory(
-            big,
-            np.asarray(sample["future_xy"]),
-            np.asarray(sample["future_valid"]),
-            geometry,
-            colour=GT_COLOUR,
-            thickness=thickness + 1,
-            scale=scale,
-        )
     order = np.argsort(-conf, kind="stable")  # legend order: most confident first
-    all_valid = np.ones(traj.shape[1], dtype=bool)
-    for k in order[::-1].tolist():  # least confident drawn first, the best on top
-        viz.draw_trajectory(
-            big,
-            traj[k],
-            all_valid,
-            geometry,
-            colour=mode_colour(k),
-            thickness=thickness,
-            scale=scale,
-        )
-
+    big = _draw_raster(sample, channel_names, spec, traj, order, scale, show_ground_truth)
     h, w = big.shape[:2]
     fig = np.full((_TITLE_H + h + _MARGIN, _MARGIN + w + _LEGEND_W, 3), 255, np.uint8)
     fig[_TITLE_H : _TITLE_H + h, _MARGIN : _MARGIN + w] = big
     cv2.rectangle(fig, (_MARGIN - 1, _TITLE_H - 1), (_MARGIN + w, _TITLE_H + h), (160,) * 3)
-    title = (
-        f"scenario {sample.get('scenario_id', '?')}  object {sample.get('object_id', '?')}"
-        f"  {_type_name(sample.get('agent_type', '?'))}"
-    )
-    cv2.putText(fig, title, (_MARGIN, 16), _FONT, 0.5, _TEXT, 1, cv2.LINE_AA)
-    errors = None
-    if "future_xy" in sample and "future_valid" in sample:
-        errors = _min_errors(traj, np.asarray(sample["future_xy"]), sample["future_valid"])
-    if errors is not None:
-        ade, fde = errors
-        fde_text = "n/a" if math.isnan(fde) else f"{fde:.2f} m"
-        cv2.putText(
-            fig,
-            f"minADE {ade:.2f} m  minFDE {fde_text}  (2 Hz, 8 s)",
-            (_MARGIN, 33),
-            _FONT,
-            0.42,
-            _TEXT,
-            1,
-            cv2.LINE_AA,
-        )
-    x0, y = _MARGIN + w + 12, _TITLE_H + 14
-    cv2.putText(fig, "mode  confidence", (x0, y), _FONT, 0.45, _TEXT, 1, cv2.LINE_AA)
-    for k in order.tolist():
-        y += 22
-        cv2.line(fig, (x0, y - 5), (x0 + 26, y - 5), mode_colour(k), 3, cv2.LINE_AA)
-        cv2.putText(fig, f"{k}  {conf[k]:.3f}", (x0 + 34, y), _FONT, 0.45, _TEXT, 1, cv2.LINE_AA)
-    if show_ground_truth:
-        y += 26
-        cv2.line(fig, (x0, y - 5), (x0 + 26, y - 5), GT_COLOUR, 4, cv2.LINE_AA)
-        cv2.putText(fig, "ground truth", (x0 + 34, y), _FONT, 0.45, _TEXT, 1, cv2.LINE_AA)
+    _draw_title(fig, sample, traj)
+    _draw_legend(fig, _MARGIN + w + 12, conf, order, show_ground_truth)
     return fig
 
 

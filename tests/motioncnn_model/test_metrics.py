@@ -1,7 +1,7 @@
 """Tests of motioncnn_model.metrics: hand-computed cases for every metric of the WOMD spec.
 
 Every expected number is worked out by hand in the test (see the comments), following
-shared/specs/waymo-motion-metrics.md. Unless stated otherwise a GT track moves along +x at
+docs/metrics.md. Unless stated otherwise a GT track moves along +x at
 10 m/s (1 m per 10 Hz step) with x = 0 at the current step 10, so at prediction step t
 (track step 15 + 5t) the GT is at x = 5 (t + 1); boxes are 4 m x 2 m.
 """
@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -21,13 +23,12 @@ from motioncnn_model.metrics import (
     MotionMetricsAccumulator,
     StepConfig,
     TrajectoryType,
-    _box_corners,
-    _convex_intersection_area,
     breakdown_names,
     classify_trajectory_type,
     format_table,
     motion_metrics,
 )
+from motioncnn_model.metrics_overlap import box_corners, convex_intersection_area
 
 VEHICLE, PEDESTRIAN, CYCLIST, OTHER = 1, 2, 3, 4
 STEPS = np.arange(15, 91, 5)  # track step of each of the 16 prediction steps
@@ -499,7 +500,7 @@ def test_intersection_area_matches_shapely():
     n = 3000
 
     def boxes():
-        return _box_corners(
+        return box_corners(
             rng.uniform(0, 3, n),
             rng.uniform(0, 3, n),
             rng.uniform(-4, 4, n),
@@ -509,14 +510,14 @@ def test_intersection_area_matches_shapely():
 
     p, q = boxes(), boxes()
     expected = shapely.area(shapely.intersection(shapely.polygons(p), shapely.polygons(q)))
-    np.testing.assert_allclose(_convex_intersection_area(p, q), expected, atol=1e-9)
+    np.testing.assert_allclose(convex_intersection_area(p, q), expected, atol=1e-9)
     # Identical boxes, and boxes touching along an edge (shifted by exactly the width).
     h = rng.uniform(-4, 4, n)
     ones = np.ones(n)
-    a = _box_corners(0 * ones, 0 * ones, h, 4 * ones, 2 * ones)
-    b = _box_corners(-2 * np.sin(h), 2 * np.cos(h), h, 4 * ones, 2 * ones)
-    np.testing.assert_allclose(_convex_intersection_area(a, a), 8.0)
-    assert np.abs(_convex_intersection_area(a, b)).max() < 1e-10
+    a = box_corners(0 * ones, 0 * ones, h, 4 * ones, 2 * ones)
+    b = box_corners(-2 * np.sin(h), 2 * np.cos(h), h, 4 * ones, 2 * ones)
+    np.testing.assert_allclose(convex_intersection_area(a, a), 8.0)
+    assert np.abs(convex_intersection_area(a, b)).max() < 1e-10
 
 
 # ---------------------------------------------------------------------------------------
@@ -842,3 +843,34 @@ def test_format_table_lists_breakdowns_and_marks_missing_types():
     assert vehicle.split()[1:] == ["0.0000", "0.0000", "0.0000", "0.0000", "1.0000", "1.0000"]
     assert next(line for line in lines if line.startswith("TYPE_CYCLIST_15")).split()[1] == "n/a"
     assert lines[-1].startswith("AVG ")
+
+
+# ---------------------------------------------------------------------------------------
+# Import rules
+# ---------------------------------------------------------------------------------------
+
+EVALUATION_MODULES = (
+    "motioncnn_model",
+    "motioncnn_model.metrics",
+    "motioncnn_model.metrics_config",
+    "motioncnn_model.metrics_stats",
+    "motioncnn_model.metrics_overlap",
+    "motioncnn_model.metrics_average_precision",
+    "motioncnn_model.evaluate",
+    "motioncnn_model.submission",
+)
+
+
+def test_evaluation_modules_do_not_import_torch():
+    # A fresh interpreter: this test process may have imported torch already.
+    code = (
+        "import importlib, sys\n"
+        f"for name in {EVALUATION_MODULES!r}:\n"
+        "    importlib.import_module(name)\n"
+        "print(sorted(m for m in sys.modules if m == 'torch' or m.startswith('torch.')))\n"
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=False, timeout=120
+    )
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "[]", f"torch imported: {result.stdout.strip()}"
