@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import sys
 import tempfile
+import typing
 from collections import Counter
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import click
 
@@ -15,9 +19,18 @@ from rasterkit.errors import RasterkitError
 from rasterkit.executors import single_thread_environment
 from rasterkit_cli.common import CONTEXT
 
-# One process per core: numerical thread pools would only busy-wait. The commands
-# import numpy lazily, so this runs first.
+if TYPE_CHECKING:
+    from rasterkit.convert import ConvertSummary, ShardResult
+    from rasterkit.executors import Executor
+    from rasterkit.presets import RasterSpec
+
+# One process per core: numerical thread pools would only busy-wait. This runs before
+# anything imports numpy.
 single_thread_environment()
+
+# The conversion options are declared once, in ConvertOptions; `convert`'s click
+# options are made from them (see conversion_options), so they are needed here.
+from rasterkit.convert import ConvertOptions  # noqa: E402
 
 
 @click.group(context_settings=CONTEXT)
@@ -60,7 +73,7 @@ class _Progress:
                 f"records={self.records} samples={self.samples} {rate:.0f} samples/s", refresh=True
             )
 
-    def shard(self, result, summary) -> None:  # type: ignore[no-untyped-def]
+    def shard(self, result: ShardResult | None, summary: ConvertSummary) -> None:
         if self.bar is not None:
             self.bar.update(1)
         elif not self.quiet:
@@ -78,13 +91,42 @@ class _Progress:
         if self.bar is not None:
             self.bar.close()
 
+    def __enter__(self) -> _Progress:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def conversion_options(command: Callable[..., Any]) -> Callable[..., Any]:
+    """Add one click option per conversion option (the fields of
+    :class:`~rasterkit.convert.ConvertOptions` that have a flag), in their order; each
+    passes its value under the field's name."""
+    for name, hint, default, info in reversed(ConvertOptions.option_fields()):
+        if info.flag is None:
+            continue
+        kind = next((a for a in typing.get_args(hint) if a is not type(None)), hint)
+        if kind is bool:
+            decorator = click.option(info.flag, name, is_flag=True, help=info.help)
+        else:
+            decorator = click.option(
+                info.flag,
+                name,
+                type=click.Choice(info.choices) if info.choices else kind,
+                default=default,
+                show_default=default is not None,
+                help=info.help,
+            )
+        command = decorator(command)
+    return command
+
 
 @main.command(context_settings=CONTEXT)
-@click.argument("paths", nargs=-1, required=True)
+@click.argument("paths", nargs=-1, required=True, metavar="INPUTS... OUTPUT.zarr")
 @click.option(
     "--example",
     is_flag=True,
-    help="Convert a generated WOMD-schema example (2 synthetic shards); PATHS is just OUTPUT.",
+    help="Convert a generated WOMD-schema example (2 synthetic shards); give just OUTPUT.zarr.",
 )
 @click.option("--workers", "-j", type=int, default=None, help="Local worker processes [CPUs].")
 @click.option(
@@ -112,29 +154,9 @@ class _Progress:
     "params",
     multiple=True,
     metavar="LAYER.PARAM=VALUE",
-    help="Override a layer parameter, e.g. roadmap.style=reference (repeatable).",
+    help="Override a layer parameter, e.g. roadmap.stop_sign_radius=2 (repeatable).",
 )
-@click.option(
-    "--select",
-    "selection",
-    type=click.Choice(["tracks_to_predict", "all", "objects_of_interest"]),
-    default="tracks_to_predict",
-    show_default=True,
-    help="Which agents become samples.",
-)
-@click.option("--limit", type=int, default=None, help="Read at most N records of each shard.")
-@click.option(
-    "--womd-version",
-    type=click.Choice(["1.0", "1.1", "1.2"]),
-    default=None,
-    help="WOMD version of the inputs [detected per record].",
-)
-@click.option(
-    "--skip-bad-records",
-    is_flag=True,
-    help="Skip (and count) records that fail to parse instead of failing their shard.",
-)
-@click.option("--codec", default=None, help="Raster codec (see docs/store-format.md).")
+@conversion_options
 @click.option("--overwrite", is_flag=True, help="Replace an existing store.")
 @click.option("--resume", is_flag=True, help="Continue an interrupted conversion.")
 @click.option("--quiet", "-q", is_flag=True, help="No progress output.")
@@ -147,14 +169,10 @@ def convert(
     preset: str,
     layers: str | None,
     params: tuple[str, ...],
-    selection: str,
-    limit: int | None,
-    womd_version: str | None,
-    skip_bad_records: bool,
-    codec: str | None,
     overwrite: bool,
     resume: bool,
     quiet: bool,
+    **options: Any,
 ) -> None:
     """Convert WOMD tf.Example shards INPUTS... into the store OUTPUT.zarr.
 
@@ -162,13 +180,53 @@ def convert(
     input shard is one unit of work; each becomes visible in the store only once
     complete, so an interrupted run continues with --resume.
     """
-    from rasterkit.convert import ConvertOptions, default_workers
     from rasterkit.convert import convert as run_convert
-    from rasterkit.presets import get_preset
-    from rasterkit.store import DEFAULT_RASTER_CODEC
+    from rasterkit.convert import default_workers
+    from rasterkit.womd import resolve_inputs
 
     if overwrite and resume:
         raise click.UsageError("--overwrite and --resume exclude each other")
+    inputs, output = _inputs_and_output(paths, example, workers, scheduler, scheduler_file)
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    with contextlib.ExitStack() as stack:
+        try:
+            convert_options = ConvertOptions(spec=_spec(preset, layers, params), **options)
+            executor = None
+            if scheduler or scheduler_file:
+                executor, output = _dask_executor(scheduler, scheduler_file, output, quiet)
+                stack.enter_context(_quiet_dask_logs())
+            if example:
+                inputs = _write_example(stack, quiet)
+            n_shards = len(resolve_inputs(inputs))
+            progress = stack.enter_context(_Progress(n_shards, quiet))
+            summary = run_convert(
+                inputs,
+                output,
+                convert_options,
+                executor=executor,
+                workers=workers if workers is not None else min(default_workers(), n_shards),
+                overwrite=overwrite,
+                resume=resume,
+                on_progress=progress.event,
+                on_shard=progress.shard,
+            )
+        except (RasterkitError, ValueError) as exc:
+            raise click.ClickException(str(exc)) from None
+        except OSError as exc:  # e.g. the output is not writable, or its credentials fail
+            raise click.ClickException(f"{output}: {type(exc).__name__}: {exc}") from None
+    if not quiet:
+        _print_summary(summary)
+
+
+def _inputs_and_output(
+    paths: tuple[str, ...],
+    example: bool,
+    workers: int | None,
+    scheduler: str | None,
+    scheduler_file: str | None,
+) -> tuple[list[str], str]:
+    """The inputs and the output of ``convert``'s arguments, after checking that the
+    arguments and the options that pick where it runs fit together."""
     if scheduler and scheduler_file:
         raise click.UsageError("--scheduler and --scheduler-file exclude each other")
     on_dask = bool(scheduler or scheduler_file)
@@ -185,71 +243,78 @@ def convert(
     output = paths[-1]
     if on_dask and output.startswith("memory://"):
         raise click.UsageError("a memory:// store is not reachable from Dask worker processes")
-    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    return inputs, output
+
+
+def _spec(preset: str, layers: str | None, params: tuple[str, ...]) -> RasterSpec:
+    """The raster spec of ``--preset``, ``--layers`` and ``--param``, its layers built once
+    here so that a bad layer or parameter fails now, not in a worker."""
+    from rasterkit.presets import get_preset
+
+    spec = get_preset(preset)
+    if layers or params:
+        names = [n.strip() for n in layers.split(",") if n.strip()] if layers else None
+        spec = spec.with_layers(names, _parse_params(params))
+    spec.build_layers()
+    return spec
+
+
+def _dask_executor(
+    scheduler: str | None, scheduler_file: str | None, output: str, quiet: bool
+) -> tuple[Executor, str]:
+    """The Dask executor of ``--scheduler``/``--scheduler-file``, and the output as every
+    worker must see it: a relative local path made absolute (their working directory
+    may differ), with a warning if workers on other machines must reach it."""
+    from rasterkit.dask_executor import DaskExecutor
+
+    executor = DaskExecutor(scheduler, scheduler_file=scheduler_file)
+    local = output[len("file://") :] if output.startswith("file://") else output
+    if "://" not in local and not Path(local).expanduser().is_absolute():
+        output = str(Path(local).expanduser().absolute())
+        if executor.remote and not quiet:
+            click.echo(
+                f"warning: workers write to {output}: it must be on a filesystem "
+                "every worker mounts at this path (or give a gs:// / s3:// URL)",
+                err=True,
+            )
+    return executor, output
+
+
+@contextlib.contextmanager
+def _quiet_dask_logs() -> Iterator[None]:
+    """Keep the INFO lines of ``distributed`` (cluster start and stop, every connection)
+    off the terminal while a conversion runs on Dask; its warnings and errors still show.
+
+    Importing ``distributed`` sets its logger to INFO, and with the root handler this
+    command installs those records would all be printed.
+    """
+    logger = logging.getLogger("distributed")
+    level = logger.level
+    logger.setLevel(max(level, logging.WARNING))
     try:
-        spec = get_preset(preset)
-        if layers or params:
-            names = [n.strip() for n in layers.split(",") if n.strip()] if layers else None
-            spec = spec.with_layers(names, _parse_params(params))
-        spec.build_layers()  # fail here, not in a worker, on a bad layer or parameter
-        options = ConvertOptions(
-            spec=spec,
-            selection=selection,
-            limit=limit,
-            version=womd_version,
-            skip_bad_records=skip_bad_records,
-            raster_codec=codec or DEFAULT_RASTER_CODEC,
-        )
-        executor = None
-        if on_dask:
-            from rasterkit.dask_executor import DaskExecutor
+        yield
+    finally:
+        logger.setLevel(level)
 
-            executor = DaskExecutor(scheduler, scheduler_file=scheduler_file)
-            # Workers write the parts themselves: a local path must mean the same
-            # directory to every one of them (their working directory may differ).
-            local = output[len("file://") :] if output.startswith("file://") else output
-            if "://" not in local and not Path(local).expanduser().is_absolute():
-                output = str(Path(local).expanduser().absolute())
-                if executor.remote and not quiet:
-                    click.echo(
-                        f"warning: workers write to {output}: it must be on a filesystem "
-                        "every worker mounts at this path (or give a gs:// / s3:// URL)",
-                        err=True,
-                    )
-        with tempfile.TemporaryDirectory(prefix="rasterkit-example-") as tmp:
-            if example:
-                from rasterkit.womd import write_example_dataset
 
-                inputs = write_example_dataset(tmp, n_shards=2, scenarios_per_shard=4, seed=0)
-                if not quiet:
-                    click.echo(f"generated {len(inputs)} synthetic WOMD shards in {tmp}", err=True)
-            from rasterkit.womd import resolve_inputs
+def _write_example(stack: contextlib.ExitStack, quiet: bool) -> list[str]:
+    """Write the built-in example's synthetic shards into a temporary directory that
+    ``stack`` removes; their paths."""
+    from rasterkit.womd import write_example_dataset
 
-            n_shards = len(resolve_inputs(inputs))
-            progress = _Progress(n_shards, quiet)
-            try:
-                summary = run_convert(
-                    inputs,
-                    output,
-                    options,
-                    executor=executor,
-                    workers=workers if workers is not None else min(default_workers(), n_shards),
-                    overwrite=overwrite,
-                    resume=resume,
-                    on_progress=progress.event,
-                    on_shard=progress.shard,
-                )
-            finally:
-                progress.close()
-    except (RasterkitError, ValueError) as exc:
-        raise click.ClickException(str(exc)) from None
-    except OSError as exc:  # e.g. the output is not writable, or its credentials fail
-        raise click.ClickException(f"{output}: {type(exc).__name__}: {exc}") from None
+    tmp = stack.enter_context(tempfile.TemporaryDirectory(prefix="rasterkit-example-"))
+    inputs = write_example_dataset(tmp, n_shards=2, scenarios_per_shard=4, seed=0)
     if not quiet:
-        for line in summary.lines():
-            click.echo(line, err=True)
-        for w in summary.warnings[:10]:
-            click.echo(f"warning: {w}", err=True)
+        click.echo(f"generated {len(inputs)} synthetic WOMD shards in {tmp}", err=True)
+    return inputs
+
+
+def _print_summary(summary: ConvertSummary) -> None:
+    """The end of a conversion on stderr: its summary lines, then the first warnings."""
+    for line in summary.lines():
+        click.echo(line, err=True)
+    for w in summary.warnings[:10]:
+        click.echo(f"warning: {w}", err=True)
 
 
 @main.command(context_settings=CONTEXT)
@@ -284,6 +349,8 @@ def layers(as_json: bool) -> None:
         click.echo(f"    {len(ch)} channels: {shown}")
         for k, v in row["params"].items():
             click.echo(f"    --param {row['name']}.{k}={v}")
+        if not row["params"]:
+            click.echo("    no parameters")
 
 
 @main.command(context_settings=CONTEXT)
@@ -301,10 +368,7 @@ def presets() -> None:
         )
         for ls in spec.layers:
             params = ", ".join(f"{k}={v}" for k, v in ls.params.items())
-            click.echo(f"    {ls.layer}: {params}")
-
-
-_TYPE_NAMES = {0: "unset", 1: "vehicle", 2: "pedestrian", 3: "cyclist", 4: "other"}
+            click.echo(f"    {ls.layer}: {params}" if params else f"    {ls.layer}")
 
 
 @main.command(context_settings=CONTEXT)
@@ -312,6 +376,7 @@ _TYPE_NAMES = {0: "unset", 1: "vehicle", 2: "pedestrian", 3: "cyclist", 4: "othe
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
 def info(store_path: str, as_json: bool) -> None:
     """Describe the store STORE_PATH: samples per agent type, spec, sources, size."""
+    from rasterkit.scene import AGENT_TYPE_NAMES
     from rasterkit.store import open_store
 
     try:
@@ -327,7 +392,7 @@ def info(store_path: str, as_json: bool) -> None:
         "store": store_path,
         "samples": n,
         "scenes": store.n_scenes,
-        "agent_types": {_TYPE_NAMES.get(k, str(k)): v for k, v in sorted(types.items())},
+        "agent_types": {AGENT_TYPE_NAMES.get(k, str(k)): v for k, v in sorted(types.items())},
         "raster_shape": list(store.raster_shape),
         "preset": attrs.get("raster", {}).get("preset"),
         "channel_names": store.channel_names,
@@ -373,8 +438,8 @@ def info(store_path: str, as_json: bool) -> None:
 @main.command(context_settings=CONTEXT)
 @click.argument("store_path")
 @click.argument("index", type=int)
-@click.option("-o", "--output", type=click.Path(dir_okay=False), required=True, help="PNG file.")
-def show(store_path: str, index: int, output: str) -> None:
+@click.option("-o", "--out", type=click.Path(dir_okay=False), required=True, help="PNG file.")
+def show(store_path: str, index: int, out: str) -> None:
     """Draw sample INDEX of STORE_PATH: a colour composite with the future and every channel."""
     from rasterkit.store import open_store
     from rasterkit.viz import sample_figure, save_png
@@ -388,9 +453,9 @@ def show(store_path: str, index: int, output: str) -> None:
     except (RasterkitError, FileNotFoundError) as exc:
         raise click.ClickException(str(exc)) from None
     figure = sample_figure(sample, store.channel_names, store.raster_spec)
-    Path(output).parent.mkdir(parents=True, exist_ok=True)
-    save_png(output, figure)
-    click.echo(f"wrote {output}")
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    save_png(out, figure)
+    click.echo(f"wrote {out}")
 
 
 if __name__ == "__main__":

@@ -30,9 +30,10 @@ import logging
 import os
 import resource
 import time
+import typing
 from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
 import fsspec
@@ -43,7 +44,14 @@ from rasterkit.executors import Executor, local_executor
 from rasterkit.presets import RasterSpec
 from rasterkit.rasterize import Rasterizer
 from rasterkit.samples import SELECTIONS, scene_arrays, scene_samples
-from rasterkit.store import DEFAULT_RASTER_CODEC, DEFAULT_SHARD_SAMPLES, PartWriter, create_store
+from rasterkit.scene import Scene
+from rasterkit.store import (
+    DEFAULT_RASTER_CODEC,
+    DEFAULT_SHARD_SAMPLES,
+    PartWriter,
+    StoreWriter,
+    create_store,
+)
 from rasterkit.store import part_name as make_part_name
 from rasterkit.womd import iter_records, parse_scene, resolve_inputs
 
@@ -54,28 +62,77 @@ PROGRESS_EVERY = 8
 
 
 @dataclass(frozen=True)
+class OptionInfo:
+    """How one conversion option is described, beside its name, type and default (the
+    :class:`ConvertOptions` field): a help text, and its flag on ``rasterkit convert``
+    (None: not on the command line) with the values the command line offers."""
+
+    help: str
+    flag: str | None = None
+    choices: tuple[str, ...] | None = None
+
+
+def _option(
+    default: Any, help: str, flag: str | None = None, choices: Sequence[str] | None = None
+) -> Any:
+    """A :class:`ConvertOptions` field: its default, and its :class:`OptionInfo`."""
+    info = OptionInfo(help, flag, tuple(choices) if choices is not None else None)
+    return field(default=default, metadata={"option": info})
+
+
+@dataclass(frozen=True)
 class ConvertOptions:
     """Everything about a conversion except where its inputs and output are.
 
-    ``limit``: read at most this many records from each input shard (None: all).
-    ``version``: WOMD version of the inputs (None: detected per record).
-    ``skip_bad_records``: skip-and-count records that fail to parse instead of
-    failing their shard (broken framing always fails).
+    ``spec`` says what the rasters look like; every other field is an option, declared
+    once here with its help text and command-line flag (:meth:`option_fields`), from
+    which ``rasterkit convert`` makes its options and which the store records
+    (:meth:`store_options`).
     """
 
     spec: RasterSpec
-    selection: str = "tracks_to_predict"
-    limit: int | None = None
-    version: str | None = None
-    skip_bad_records: bool = False
-    raster_codec: str = DEFAULT_RASTER_CODEC
-    shard_samples: int = DEFAULT_SHARD_SAMPLES
+    selection: str = _option(
+        "tracks_to_predict", "Which agents become samples.", "--select", SELECTIONS
+    )
+    limit: int | None = _option(None, "Read at most N records of each shard.", "--limit")
+    version: str | None = _option(
+        None,
+        "WOMD version of the inputs [detected per record].",
+        "--womd-version",
+        ("1.0", "1.1", "1.2"),
+    )
+    skip_bad_records: bool = _option(
+        False,
+        "Skip (and count) records that fail to parse instead of failing their shard "
+        "(broken framing always fails it).",
+        "--skip-bad-records",
+    )
+    raster_codec: str = _option(
+        DEFAULT_RASTER_CODEC, "Raster codec (see docs/store-format.md).", "--codec"
+    )
+    shard_samples: int = _option(DEFAULT_SHARD_SAMPLES, "Samples per raster shard file.")
 
     def __post_init__(self) -> None:
         if self.selection not in SELECTIONS:
             raise ValueError(f"selection must be one of {', '.join(SELECTIONS)}")
         if self.limit is not None and self.limit < 1:
             raise ValueError("limit must be >= 1")
+
+    @classmethod
+    def option_fields(cls) -> list[tuple[str, Any, Any, OptionInfo]]:
+        """``(name, type, default, info)`` of every option (every field but ``spec``), in
+        order; the type is the field's annotation. Raises ``TypeError`` for a field
+        declared without :func:`_option`."""
+        hints = typing.get_type_hints(cls)
+        out = []
+        for f in fields(cls):
+            if f.name == "spec":
+                continue
+            info = f.metadata.get("option")
+            if not isinstance(info, OptionInfo):
+                raise TypeError(f"{cls.__name__}.{f.name} must be declared with _option(...)")
+            out.append((f.name, hints[f.name], f.default, info))
+        return out
 
     def store_options(self) -> dict[str, Any]:
         """The options recorded in the store (everything but the spec, stored apart)."""
@@ -88,7 +145,8 @@ class ConvertOptions:
 class ShardTask:
     """One unit of work: convert ``source`` into part ``part`` of the store at ``store_url``.
 
-    Holds only plain data (the spec as a dict), so it can travel to any worker.
+    Holds only plain data (the spec as a dict, the other options as
+    :meth:`ConvertOptions.store_options` gives them), so it can travel to any worker.
     """
 
     source: str
@@ -96,10 +154,11 @@ class ShardTask:
     part: str
     store_url: str
     spec: dict
-    selection: str
-    limit: int | None
-    version: str | None
-    skip_bad_records: bool
+    options: dict
+
+    def convert_options(self) -> ConvertOptions:
+        """The conversion's options, rebuilt from the plain data."""
+        return ConvertOptions(spec=RasterSpec.from_dict(self.spec), **self.options)
 
 
 @dataclass
@@ -141,84 +200,128 @@ def _source_size(source: str) -> int | None:
         return None
 
 
+class _ShardProgress:
+    """Counts a shard task's records and samples and reports them every
+    :data:`PROGRESS_EVERY` records (and once at the end)."""
+
+    def __init__(self, part: str, report: Callable[[dict], None] | None) -> None:
+        self.part = part
+        self.report = report
+        self.records = self.samples = 0
+
+    def add(self, records: int = 0, samples: int = 0) -> None:
+        self.records += records
+        self.samples += samples
+
+    def maybe_report(self) -> None:
+        if self.records >= PROGRESS_EVERY:
+            self.flush()
+
+    def flush(self, final: bool = False) -> None:
+        """Report the counts not reported yet (with ``final``, even if there are none)."""
+        if self.report is not None and (final or self.records):
+            self.report({"part": self.part, "records": self.records, "samples": self.samples})
+            self.records = self.samples = 0
+
+
 def convert_shard(task: ShardTask, report: Callable[[dict], None] | None = None) -> ShardResult:
     """Convert one input shard into its store part (runs in a worker).
 
     Raises :class:`~rasterkit.errors.RecordError` (naming the shard and record) for
     input that cannot be converted; the part is then not written.
     """
-    spec = RasterSpec.from_dict(task.spec)
-    rasterizer = Rasterizer(spec)
+    options = task.convert_options()
     result = ShardResult(source=task.source, part=task.part)
-    skipped: Counter = Counter()
-    t_read = t_parse = t_raster = t_write = 0.0
+    seconds: Counter = Counter()  # per stage
+    progress = _ShardProgress(task.part, report)
     t_start = time.perf_counter()
-    since_report = [0, 0]
-
-    def _report(final: bool = False) -> None:
-        if report is not None and (final or since_report[0]):
-            report({"part": task.part, "records": since_report[0], "samples": since_report[1]})
-            since_report[0] = since_report[1] = 0
-
     attrs = {"source": task.source, "source_index": task.source_index}
     with PartWriter(task.store_url, task.part, attrs, overwrite=True) as writer:
-        records = iter_records(task.source)
-        while True:
-            t0 = time.perf_counter()
-            try:
-                index, raw = next(records)
-            except StopIteration:
-                break
-            t1 = time.perf_counter()
-            t_read += t1 - t0
-            if task.limit is not None and index >= task.limit:
-                break
-            result.records += 1
-            since_report[0] += 1
-            try:
-                scene = parse_scene(raw, source=task.source, index=index, version=task.version)
-            except CorruptRecordError:
-                raise
-            except RecordError as exc:
-                if not task.skip_bad_records:
-                    raise
-                skipped[f"bad record ({type(exc).__name__})"] += 1
-                if len(result.warnings) < 20:
-                    result.warnings.append(str(exc))
-                continue
-            t2 = time.perf_counter()
-            t_parse += t2 - t1
-            samples, why = scene_samples(scene, rasterizer, task.selection)
-            skipped.update(why)
-            n = len(samples["raster"])
-            t3 = time.perf_counter()
-            t_raster += t3 - t2
-            if n:
-                samples["scene_index"] = np.full(n, writer.n_scenes, np.int32)
-                samples["record_index"] = np.full(n, index, np.int32)
-                writer.append(samples, scene_arrays(scene))
-                result.scenes += 1
-                result.samples += n
-                since_report[1] += n
-            t_write += time.perf_counter() - t3
-            if since_report[0] >= PROGRESS_EVERY:
-                _report()
+        skipped = _convert_records(task, options, writer, result, seconds, progress)
         result.skipped = dict(sorted(skipped.items()))
         result.source_bytes = _source_size(task.source)
         t0 = time.perf_counter()
         summary = writer.commit({"source_info": result.source_info()})
-        t_write += time.perf_counter() - t0
-    _report(final=True)
+        seconds["write"] += time.perf_counter() - t0
+    progress.flush(final=True)
     result.bytes_written = int(summary.get("bytes", 0))
     result.seconds = {
-        "read": t_read,
-        "parse": t_parse,
-        "rasterize": t_raster,
-        "write": t_write,
+        **{stage: seconds[stage] for stage in ("read", "parse", "rasterize", "write")},
         "total": time.perf_counter() - t_start,
     }
     result.peak_rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     return result
+
+
+def _convert_records(
+    task: ShardTask,
+    options: ConvertOptions,
+    writer: PartWriter,
+    result: ShardResult,
+    seconds: Counter,
+    progress: _ShardProgress,
+) -> Counter:
+    """Read, parse and rasterize the shard's records into ``writer``; counts go to
+    ``result``, stage times to ``seconds``. Returns the skip reasons, counted."""
+    rasterizer = Rasterizer(options.spec)
+    skipped: Counter = Counter()
+    records = iter_records(task.source)
+    while True:
+        t0 = time.perf_counter()
+        try:
+            index, raw = next(records)
+        except StopIteration:
+            break
+        t1 = time.perf_counter()
+        seconds["read"] += t1 - t0
+        if options.limit is not None and index >= options.limit:
+            break
+        result.records += 1
+        progress.add(records=1)
+        scene = _parse_or_skip(raw, task.source, index, options, skipped, result.warnings)
+        if scene is None:
+            continue
+        t2 = time.perf_counter()
+        seconds["parse"] += t2 - t1
+        samples, why = scene_samples(scene, rasterizer, options.selection)
+        skipped.update(why)
+        n = len(samples["raster"])
+        t3 = time.perf_counter()
+        seconds["rasterize"] += t3 - t2
+        if n:
+            samples["scene_index"] = np.full(n, writer.n_scenes, np.int32)
+            samples["record_index"] = np.full(n, index, np.int32)
+            writer.append(samples, scene_arrays(scene))
+            result.scenes += 1
+            result.samples += n
+            progress.add(samples=n)
+        seconds["write"] += time.perf_counter() - t3
+        progress.maybe_report()
+    return skipped
+
+
+def _parse_or_skip(
+    raw: bytes,
+    source: str,
+    index: int,
+    options: ConvertOptions,
+    skipped: Counter,
+    warnings: list[str],
+) -> Scene | None:
+    """The record's scene; None for a bad record skipped by ``skip_bad_records`` (counted
+    in ``skipped``, the first 20 messages kept in ``warnings``). Broken framing always
+    raises."""
+    try:
+        return parse_scene(raw, source=source, index=index, version=options.version)
+    except CorruptRecordError:
+        raise
+    except RecordError as exc:
+        if not options.skip_bad_records:
+            raise
+        skipped[f"bad record ({type(exc).__name__})"] += 1
+        if len(warnings) < 20:
+            warnings.append(str(exc))
+        return None
 
 
 @dataclass
@@ -237,6 +340,16 @@ class ConvertSummary:
     stage_seconds: Counter = field(default_factory=Counter)
     failures: list[str] = field(default_factory=list)
     results: list[ShardResult] = field(default_factory=list)
+
+    def add(self, result: ShardResult) -> None:
+        """Count in a converted shard."""
+        self.shards_done += 1
+        self.records += result.records
+        self.samples += result.samples
+        self.skipped.update(result.skipped)
+        self.warnings.extend(result.warnings)
+        self.stage_seconds.update(result.seconds)
+        self.results.append(result)
 
     def lines(self) -> list[str]:
         """A human summary, one line each."""
@@ -283,6 +396,43 @@ def convert(
     can be resumed once the input is fixed or skipped).
     """
     sources = resolve_inputs(list(inputs))
+    writer = _open_output(output, sources, options, overwrite=overwrite, resume=resume)
+    summary = ConvertSummary(store=writer.url, shards=len(sources))
+    tasks = _pending_tasks(sources, writer, options, summary)
+    executor = executor or local_executor(workers)
+    log.info(
+        "converting %d shards (%d already done) on %s",
+        len(tasks),
+        summary.shards_resumed,
+        executor,
+    )
+    t0 = time.perf_counter()
+    for task, outcome in executor.run(convert_shard, tasks, on_progress or (lambda e: None)):
+        result: ShardResult | None = None
+        if isinstance(outcome, BaseException):
+            summary.failures.append(_describe_failure(task, outcome))
+        else:
+            result = outcome
+            writer.record_part(task.part, result.source_info())
+            summary.add(result)
+        if on_shard is not None:
+            on_shard(result, summary)
+    summary.seconds = time.perf_counter() - t0
+    if summary.failures:
+        raise ShardError(
+            f"{len(summary.failures)} of {len(tasks)} shards failed:\n  "
+            + "\n  ".join(summary.failures)
+            + "\nThe other shards are committed; fix or skip the input, then rerun with --resume."
+        )
+    writer.finalize()
+    return summary
+
+
+def _open_output(
+    output: str, sources: list[str], options: ConvertOptions, *, overwrite: bool, resume: bool
+) -> StoreWriter:
+    """Create the store ``output`` (or reopen it with ``resume``, checking that the
+    options are the original run's), recording the spec and the options."""
     spec_dict = options.spec.to_dict()
     store_options = {**options.store_options(), "inputs": sources}
     writer = create_store(
@@ -298,57 +448,26 @@ def convert(
     )
     if resume:
         _check_resume_options(writer.attrs.get("options", {}), store_options, output)
+    return writer
+
+
+def _pending_tasks(
+    sources: list[str], writer: StoreWriter, options: ConvertOptions, summary: ConvertSummary
+) -> list[ShardTask]:
+    """One task per source whose part the store does not have yet (the others are
+    counted in ``summary`` as resumed)."""
     done = writer.completed_parts()
     width = max(5, len(str(len(sources) - 1)))
+    spec_dict = options.spec.to_dict()
+    task_options = options.store_options()
     tasks = []
-    summary = ConvertSummary(store=writer.url, shards=len(sources))
     for i, source in enumerate(sources):
         name = make_part_name(i, width)
         if name in done:  # committed earlier; create_store(resume=True) recorded it
             summary.shards_resumed += 1
             continue
-        tasks.append(
-            ShardTask(
-                source=source,
-                source_index=i,
-                part=name,
-                store_url=writer.url,
-                spec=spec_dict,
-                selection=options.selection,
-                limit=options.limit,
-                version=options.version,
-                skip_bad_records=options.skip_bad_records,
-            )
-        )
-    executor = executor or local_executor(workers)
-    log.info("converting %d shards (%d already done) on %s", len(tasks), len(done), executor)
-    t0 = time.perf_counter()
-    for task, outcome in executor.run(convert_shard, tasks, on_progress or (lambda e: None)):
-        if isinstance(outcome, BaseException):
-            summary.failures.append(_describe_failure(task, outcome))
-            if on_shard is not None:
-                on_shard(None, summary)
-            continue
-        result: ShardResult = outcome
-        writer.record_part(task.part, result.source_info())
-        summary.shards_done += 1
-        summary.records += result.records
-        summary.samples += result.samples
-        summary.skipped.update(result.skipped)
-        summary.warnings.extend(result.warnings)
-        summary.stage_seconds.update(result.seconds)
-        summary.results.append(result)
-        if on_shard is not None:
-            on_shard(result, summary)
-    summary.seconds = time.perf_counter() - t0
-    if summary.failures:
-        raise ShardError(
-            f"{len(summary.failures)} of {len(tasks)} shards failed:\n  "
-            + "\n  ".join(summary.failures)
-            + "\nThe other shards are committed; fix or skip the input, then rerun with --resume."
-        )
-    writer.finalize()
-    return summary
+        tasks.append(ShardTask(source, i, name, writer.url, spec_dict, task_options))
+    return tasks
 
 
 def _describe_failure(task: ShardTask, exc: BaseException) -> str:

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
+import pickle
 import signal
 import subprocess
 import sys
@@ -13,7 +15,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from rasterkit.convert import ConvertOptions, ShardError, convert
+from rasterkit.convert import ConvertOptions, ShardError, ShardTask, convert
 from rasterkit.errors import LayerError, StoreError
 from rasterkit.layers import available_layers, build_layer, register_layer
 from rasterkit.presets import get_preset
@@ -133,7 +135,8 @@ def test_kill_minus_nine_then_resume_gives_the_same_store(tmp_path):
         "-q",
     ]
     proc = subprocess.Popen(cmd, cwd=REPO)
-    first = out / "parts" / "00000" / "_COMPLETE"
+    # A local part appears under its name only once committed (renamed into place).
+    first = out / "parts" / "00000" / "zarr.json"
     deadline = time.time() + 120
     while not first.exists() and time.time() < deadline and proc.poll() is None:
         time.sleep(0.02)
@@ -289,6 +292,65 @@ def test_cli_layers_params_and_errors(shards, tmp_path):
     for command in ("convert", "layers", "presets", "info", "show"):
         r = runner.invoke(cli, [command, "--help"])
         assert r.exit_code == 0 and len(r.output) > 100
+
+
+def test_cli_options_are_made_from_the_conversion_options(shards, tmp_path):
+    """``convert``'s options come from ConvertOptions' fields: each flag sets its field,
+    and the store records exactly what the same options give in Python."""
+    flags = {name: info.flag for name, _, _, info in ConvertOptions.option_fields()}
+    assert flags == {
+        "selection": "--select",
+        "limit": "--limit",
+        "version": "--womd-version",
+        "skip_bad_records": "--skip-bad-records",
+        "raster_codec": "--codec",
+        "shard_samples": None,  # not on the command line
+    }
+    runner = CliRunner()
+    help_text = runner.invoke(cli, ["convert", "--help"]).output
+    assert "convert [OPTIONS] INPUTS... OUTPUT.zarr" in help_text
+    assert all(flag in help_text for flag in flags.values() if flag)
+    assert "--shard-samples" not in help_text
+    base = ["convert", shards[0], "-j", "1", "-q"]
+    given = ["--select", "all", "--limit", "1", "--womd-version", "1.1", "--skip-bad-records"]
+    for args, options in (
+        (["--limit", "1"], _options(limit=1)),
+        (
+            [*given, "--codec", "zstd-1"],
+            _options(
+                selection="all",
+                limit=1,
+                version="1.1",
+                skip_bad_records=True,
+                raster_codec="zstd-1",
+            ),
+        ),
+    ):
+        out = tmp_path / f"o{len(args)}.zarr"
+        r = runner.invoke(cli, [*base[:2], str(out), *base[2:], *args])
+        assert r.exit_code == 0, r.output
+        recorded = open_store(str(out)).attrs["options"]
+        assert recorded == {**options.store_options(), "inputs": [shards[0]]}
+        assert list(recorded) == [*options.store_options(), "inputs"]
+
+
+def test_every_option_is_declared_with_its_description():
+    @dataclasses.dataclass(frozen=True)
+    class Extended(ConvertOptions):
+        extra: int = 0  # a plain field: no help text, no flag
+
+    with pytest.raises(TypeError, match=r"Extended\.extra must be declared with _option"):
+        Extended.option_fields()
+
+
+def test_shard_task_carries_the_options_as_plain_data():
+    options = _options(spec=get_preset("motioncnn-reference"), selection="all", limit=3)
+    task = ShardTask("in.tfrecord", 0, "00000", "out.zarr", options.spec.to_dict(), {})
+    task = dataclasses.replace(task, options=options.store_options())
+    task = pickle.loads(pickle.dumps(task))
+    rebuilt = task.convert_options()
+    assert rebuilt.store_options() == options.store_options()
+    assert rebuilt.spec.to_dict() == options.spec.to_dict()
 
 
 def test_fsspec_memory_urls_in_and_out(shards):

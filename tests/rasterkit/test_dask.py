@@ -5,8 +5,11 @@ from __future__ import annotations
 
 import functools
 import json
+import logging
 import os
+import re
 import signal
+import subprocess
 import sys
 from pathlib import Path
 
@@ -251,14 +254,49 @@ def test_transient_error_retried_input_error_reported(shards, cluster, tmp_path,
 
 @pytest.mark.slow
 @needs_dask
-def test_cli_scheduler_local_writes_file_url(shards, reference, tmp_path):
+def test_cli_scheduler_local_writes_file_url_without_dask_info_lines(shards, reference, tmp_path):
+    """The command as a user runs it (its own process, so its own logging set-up): the
+    store equals the local one, and the output has the progress and the summary but
+    none of distributed's INFO lines (cluster start-up, connections, shutdown)."""
     out = tmp_path / "cli.zarr"
-    result = CliRunner().invoke(
-        cli, ["convert", *shards, f"file://{out}", "--scheduler", "local:2", "-q"]
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "rasterkit_cli.rasterkit",
+            "convert",
+            *shards,
+            f"file://{out}",
+            "--scheduler",
+            "local:2",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
-    assert result.exit_code == 0, result.output
+    assert proc.returncode == 0, proc.stderr
+    lines = (proc.stdout + proc.stderr).splitlines()
+    assert any("samples written" in line for line in lines), lines
+    assert sum(line.startswith("[") for line in lines) == len(shards)  # one per shard
+    assert [line for line in lines if re.search(r"\bINFO\b", line)] == []
     _assert_same_store(reference, out)
     assert _leftovers(out) == []
+
+
+@needs_dask
+def test_dask_logs_are_quiet_below_warning_while_the_cli_runs():
+    from rasterkit_cli.rasterkit import _quiet_dask_logs
+
+    logger = logging.getLogger("distributed.scheduler")
+    before = logging.getLogger("distributed").level
+    logging.getLogger("distributed").setLevel(logging.INFO)  # what importing it does
+    try:
+        with _quiet_dask_logs():
+            assert not logger.isEnabledFor(logging.INFO)
+            assert logger.isEnabledFor(logging.WARNING) and logger.isEnabledFor(logging.ERROR)
+        assert logger.isEnabledFor(logging.INFO)  # restored
+    finally:
+        logging.getLogger("distributed").setLevel(before)
 
 
 # ------------------------------------------------------------------------ fast
