@@ -5,7 +5,8 @@ This package is the one place that knows the WOMD format: TFRecord framing
 the feature table (:mod:`~rasterkit.womd.features`), parsing into the format-neutral
 :class:`~rasterkit.scene.Scene` (:mod:`~rasterkit.womd.parse`), the TensorFlow
 reference reader (:mod:`~rasterkit.womd.tf_reader`, needs ``rasterkit[tf]``) and a
-synthetic shard writer (:mod:`~rasterkit.womd.synthetic`).
+synthetic shard writer (:mod:`~rasterkit.womd.synthetic`, with the scenarios it writes
+made by :mod:`~rasterkit.womd.synthetic_scene` and :mod:`~rasterkit.womd.synthetic_map`).
 """
 
 from __future__ import annotations
