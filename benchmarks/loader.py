@@ -40,7 +40,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from motioncnn_model.data import BatchLoader, EpochBatchSampler, MotionDataset
+from motioncnn_model.dataset import MotionDataset
+from motioncnn_model.loader import BatchLoader
+from motioncnn_model.sampler import EpochBatchSampler
 from rasterkit.convert import ConvertOptions, convert
 from rasterkit.presets import get_preset
 from rasterkit.store import open_store

@@ -9,7 +9,7 @@ For resnet18 and xception71 (25 input channels, 224 x 224) on whatever device is
 
 Then one line with the real loader: a store (the real WOMD record in ``--select all``
 mode replicated ``--copies`` times, or synthetic shards, or ``--store PATH``) read by
-:class:`motioncnn_model.data.BatchLoader` with ``--workers`` processes feeding
+:class:`motioncnn_model.loader.BatchLoader` with ``--workers`` processes feeding
 xception71's training step, and one line with the loader alone delivering batches to
 the device. Each row runs ``--warmup`` steps, then steps for ``--seconds`` (at least
 ``--min-steps``). One self-contained run, e.g. on a GPU machine::
@@ -33,9 +33,11 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from motioncnn_model.data import BatchLoader, EpochBatchSampler, MotionDataset
+from motioncnn_model.dataset import MotionDataset
+from motioncnn_model.loader import BatchLoader
 from motioncnn_model.loss import mixture_nll
 from motioncnn_model.model import MotionCNN
+from motioncnn_model.sampler import EpochBatchSampler
 
 DEFAULT_REAL = Path(__file__).resolve().parents[2] / "shared/womd/motion_data_one_example.tfrecord"
 

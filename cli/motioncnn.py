@@ -251,7 +251,7 @@ def predict(
     yaw, index. Load with numpy.load(OUT).
     """
     from motioncnn_model.checkpoint import load_model
-    from motioncnn_model.data import resolve_device
+    from motioncnn_model.loader import resolve_device
     from motioncnn_model.predict import predict as run_predict
     from motioncnn_model.predict import save_predictions
 

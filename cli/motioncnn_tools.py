@@ -61,7 +61,7 @@ def _load_predictions(
         raise click.UsageError("give exactly one of --predictions and --checkpoint")
     if checkpoint is not None:
         from motioncnn_model.checkpoint import load_model
-        from motioncnn_model.data import resolve_device
+        from motioncnn_model.loader import resolve_device
         from motioncnn_model.predict import predict
 
         dev = resolve_device(device)

@@ -11,10 +11,12 @@ cheap (no torch); the submodules need torch and timm (the ``model`` extra):
   unnormalised sum over valid steps (the objective behind the published numbers, and
   the true likelihood of the model); ``"valid_steps"`` divides by the number of valid
   steps (see the module doc for the trade-off).
-* :mod:`motioncnn_model.data` -- :class:`~motioncnn_model.data.MotionDataset` over one
-  or several stores, :class:`~motioncnn_model.data.EpochBatchSampler` (seeded,
-  epoch-aware, rank-split, resumable) and :class:`~motioncnn_model.data.BatchLoader`
-  (uint8 to the device, ``/255`` there; compressed chunks from the workers).
+* :mod:`motioncnn_model.dataset` -- :class:`~motioncnn_model.dataset.MotionDataset` over
+  one or several stores.
+* :mod:`motioncnn_model.sampler` -- :class:`~motioncnn_model.sampler.EpochBatchSampler`
+  (seeded, epoch-aware, rank-split, resumable).
+* :mod:`motioncnn_model.loader` -- :class:`~motioncnn_model.loader.BatchLoader` (uint8
+  to the device, ``/255`` there; compressed chunks from the workers).
 * :mod:`motioncnn_model.train` -- the paper's recipe as a resumable
   :class:`~motioncnn_model.train.Trainer` (``motioncnn train``).
 * :mod:`motioncnn_model.checkpoint` -- atomic checkpoints, RNG state, ``load_model``.
@@ -40,9 +42,9 @@ __all__ = [
 ]
 
 _LAZY = {
-    "BatchLoader": "motioncnn_model.data",
-    "EpochBatchSampler": "motioncnn_model.data",
-    "MotionDataset": "motioncnn_model.data",
+    "BatchLoader": "motioncnn_model.loader",
+    "EpochBatchSampler": "motioncnn_model.sampler",
+    "MotionDataset": "motioncnn_model.dataset",
     "MotionCNN": "motioncnn_model.model",
     "TrainConfig": "motioncnn_model.train",
     "Trainer": "motioncnn_model.train",

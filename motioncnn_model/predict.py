@@ -30,13 +30,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from motioncnn_model.data import (
-    BatchLoader,
-    EpochBatchSampler,
-    MotionDataset,
-    StoreLike,
-    resolve_device,
-)
+from motioncnn_model.dataset import MotionDataset, StoreLike
+from motioncnn_model.loader import BatchLoader, resolve_device
+from motioncnn_model.sampler import EpochBatchSampler
 
 __all__ = ["PREDICTION_KEYS", "local_to_world", "predict", "save_predictions"]
 

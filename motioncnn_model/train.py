@@ -85,9 +85,11 @@ from motioncnn_model.checkpoint import (
     rng_state,
     set_rng_state,
 )
-from motioncnn_model.data import BatchLoader, EpochBatchSampler, MotionDataset, resolve_device
+from motioncnn_model.dataset import MotionDataset
+from motioncnn_model.loader import BatchLoader, resolve_device
 from motioncnn_model.loss import mixture_nll
 from motioncnn_model.model import MotionCNN, import_timm
+from motioncnn_model.sampler import EpochBatchSampler
 
 __all__ = [
     "DEFAULT_STEPS",

@@ -8,8 +8,8 @@ reach (a shared filesystem path or a ``gs://`` / ``s3://`` URL; see
 docs/scaling.md).
 
 Fault tolerance comes from two layers. A part becomes visible only when its writer
-commits it (tmp directory renamed into place, or a ``_COMPLETE`` marker written
-last), so a worker that dies mid-shard leaves nothing a reader sees. Dask then
+commits it (tmp directory renamed into place, or the part group's ``zarr.json``
+written last), so a worker that dies mid-shard leaves nothing a reader sees. Dask then
 reruns the task: a task whose worker died is rescheduled on another worker (up to
 ``distributed.scheduler.allowed-failures`` deaths, then it fails with
 ``KilledWorker``), and a task that raised an unexpected exception (I/O, memory) is

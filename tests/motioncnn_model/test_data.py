@@ -10,14 +10,9 @@ import pytest
 torch = pytest.importorskip("torch")
 
 
-from motioncnn_model.data import (  # noqa: E402
-    BatchLoader,
-    EpochBatchSampler,
-    MotionDataset,
-    _unpack_torch,
-    pack_masks,
-    unpack_masks,
-)
+from motioncnn_model.dataset import MotionDataset  # noqa: E402
+from motioncnn_model.loader import BatchLoader, _unpack_torch, pack_masks, unpack_masks  # noqa: E402
+from motioncnn_model.sampler import EpochBatchSampler  # noqa: E402
 from rasterkit.store import open_store  # noqa: E402
 
 

@@ -12,6 +12,7 @@ import subprocess
 import sys
 import textwrap
 import uuid
+import warnings
 from pathlib import Path
 
 import fsspec
@@ -23,6 +24,8 @@ from zarr.codecs import TransposeCodec, ZstdCodec
 import rasterkit
 from rasterkit import store as rks
 from rasterkit.errors import StoreError
+from rasterkit.store import format as rk_format
+from rasterkit.store import location as rk_location
 
 REPO = Path(__file__).resolve().parents[2]
 C, H, W = 25, 20, 16  # small rasters keep the tests fast; W != H catches axis mix-ups
@@ -277,6 +280,77 @@ def test_reexport_and_nbytes(three_parts):
     assert store.n_files() == sum(1 for f in Path(path).rglob("*") if f.is_file())
 
 
+# --------------------------------------------------- other zarr readers
+
+
+def _part_contents(store, name: str) -> dict[str, np.ndarray]:
+    """Every array of part ``name`` as open_store returns it, by field."""
+    fields = store.sample_fields
+    p = store.parts.index(name)
+    batch = store.get_batch(np.nonzero(fields["part_index"] == p)[0])
+    out = {k: batch[k] for k, f in rks.SCHEMA.items() if f.level == "sample"}
+    scenes = [store.get_scene((name, s)) for s in range(store.part_attrs(name)["n_scenes"])]
+    for k, f in rks.SCHEMA.items():
+        if f.level == "scene":
+            out[k] = np.array([sc[k] for sc in scenes])
+    return out
+
+
+def _assert_part_equal(got: dict, want: dict) -> None:
+    assert set(got) == set(want)
+    for k, v in want.items():
+        if rks.SCHEMA[k].dtype == "str":
+            assert [str(x) for x in np.asarray(got[k]).tolist()] == v.tolist(), k
+        else:
+            g = np.asarray(got[k])
+            assert g.dtype == np.dtype(rks.SCHEMA[k].dtype), k
+            assert g.shape[0] == v.shape[0] and np.array_equal(g.reshape(v.shape), v), k
+
+
+def test_zarr_lists_and_reads_a_finished_store_without_warnings(three_parts):
+    path, _ = three_parts
+    store = rks.open_store(path)
+    assert not list(Path(path).rglob(rks.COMPLETE_KEY))  # the group's zarr.json commits
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        root = zarr.open_group(str(path), mode="r")
+        members = dict(root.members(max_depth=None))
+        arrays = {k: v[...] for k, v in members.items() if isinstance(v, zarr.Array)}
+    groups = {k for k, v in members.items() if isinstance(v, zarr.Group)}
+    assert groups == {"parts", *(f"parts/{n}" for n in store.parts)}
+    assert set(arrays) == {f"parts/{n}/{k}" for n in store.parts for k in rks.SCHEMA}
+    for name in store.parts:
+        got = {k: arrays[f"parts/{name}/{k}"] for k in rks.SCHEMA}
+        _assert_part_equal(got, _part_contents(store, name))
+
+
+def test_parts_of_older_stores_with_a_marker_file_still_read(three_parts):
+    """Older rasterkit wrote a _COMPLETE file beside each part's zarr.json."""
+    path, data = three_parts
+    for name in ("00000", "00001", "00002"):
+        attrs = json.loads((path / "parts" / name / "zarr.json").read_text())["attributes"]
+        marker = {k: attrs[k] for k in ("n_samples", "n_scenes", "written")}
+        (path / "parts" / name / rks.COMPLETE_KEY).write_text(json.dumps(marker))
+    store = rks.open_store(path)
+    assert store.parts == ["00000", "00001", "00002"]
+    for i, w in enumerate(expected_samples(data)):
+        assert_sample_equal(store[i], w)
+    assert new_store(path, resume=True).completed_parts() == set(store.parts)
+
+
+def test_tensorstore_reads_the_raster_array(three_parts):
+    ts = pytest.importorskip("tensorstore")
+    path, _ = three_parts
+    store = rks.open_store(path)
+    for name in ("00000", "00002"):
+        spec = {
+            "driver": "zarr3",
+            "kvstore": {"driver": "file", "path": str(path / "parts" / name / "raster")},
+        }
+        raster = ts.open(spec, read=True).result().read().result()
+        np.testing.assert_array_equal(raster, _part_contents(store, name)["raster"])
+
+
 # ------------------------------------------------------------ fast read path
 
 
@@ -286,7 +360,7 @@ def test_fast_path_identical_to_zarr(tmp_path, codec):
     n = 2 * SHARD + 5  # last shard partially filled
     data = write_parts(writer, {"00000": (n, 3, 1), "00001": (SHARD, 1, 2)})
     store = rks.open_store(writer.url)
-    assert store.fast_path_active("00000") and store.fast_path_active("00001")
+    assert store.compressed_rasters() is not None  # every part read by the shard decoder
     for part, (samples, _) in data.items():
         arr = zarr.open_array(writer.url, path=f"parts/{part}/raster", mode="r")
         assert arr.shards == (SHARD, C, H, W) and arr.chunks == (1, C, H, W)
@@ -298,7 +372,7 @@ def test_fast_path_identical_to_zarr(tmp_path, codec):
             assert np.array_equal(got, whole[j]), (part, j)
             assert np.array_equal(got, arr[j])
     slow = rks.open_store(writer.url, fast=False)
-    assert not slow.fast_path_active(0)
+    assert slow.compressed_rasters() is None
     idx = list(range(len(store)))[::-1]
     assert np.array_equal(store.get_batch(idx)["raster"], slow.get_batch(idx)["raster"])
 
@@ -333,7 +407,7 @@ def test_fast_path_reads_empty_chunks_as_fill(tmp_path):
     )
     arr[:] = raster
     store = rks.open_store(writer.url)
-    assert store.fast_path_active(0)
+    assert store.compressed_rasters() is not None
     for i in range(len(raster)):
         assert np.array_equal(store.get_raster(i), raster[i])
 
@@ -353,7 +427,7 @@ def test_unsupported_codecs_fall_back_to_zarr(tmp_path):
     )
     arr[:] = samples["raster"]
     store = rks.open_store(writer.url)
-    assert not store.fast_path_active(0)
+    assert store.compressed_rasters() is None
     for i in range(len(store)):
         assert np.array_equal(store[i]["raster"], samples["raster"][i])
 
@@ -375,8 +449,11 @@ def test_corrupt_shard_index_is_detected(tmp_path):
 def test_tmp_and_unmarked_parts_are_invisible(tmp_path):
     writer = new_store(tmp_path / "a.zarr")
     data = write_parts(writer, {"00000": (4, 1, 0), "00001": (3, 1, 1)})
-    # a part whose writer died before the marker
-    (tmp_path / "a.zarr" / "parts" / "00001" / rks.COMPLETE_KEY).unlink()
+    # a part whose writer died before the marker (its group metadata says incomplete)
+    meta_path = tmp_path / "a.zarr" / "parts" / "00001" / "zarr.json"
+    meta = json.loads(meta_path.read_text())
+    meta["attributes"]["complete"] = False
+    meta_path.write_text(json.dumps(meta))
     # a tmp part with real shards in it, never committed
     pw = rks.PartWriter(writer.url, "00002")
     pw.append(*make_part(2 * SHARD, 1, 5))
@@ -392,7 +469,7 @@ def test_tmp_and_unmarked_parts_are_invisible(tmp_path):
 
 def test_marker_only_protocol_without_rename(tmp_path, monkeypatch):
     """The object-store protocol (no rename): data in place, marker last."""
-    monkeypatch.setattr(rks, "_RENAME_LOCAL", False)
+    monkeypatch.setattr(rk_location, "_RENAME_LOCAL", False)
     writer = new_store(tmp_path / "m.zarr")
     data = write_parts(writer, {"00000": (SHARD + 1, 2, 0)})
     pw = rks.PartWriter(writer.url, "00001")
@@ -409,8 +486,9 @@ _KILL_CHILD = textwrap.dedent(
     import numpy as np
     sys.path[:0] = [{repo!r}, {tests!r}]
     from rasterkit import store as rks
+    from rasterkit.store import location
     import test_store as t
-    rks._RENAME_LOCAL = {rename!r}
+    location._RENAME_LOCAL = {rename!r}
     original = rks.PartWriter._flush_shard
     calls = []
     def slow_write(self):
@@ -428,12 +506,12 @@ _KILL_CHILD = textwrap.dedent(
 
 @pytest.mark.parametrize("rename", [True, False], ids=["rename", "marker-only"])
 def test_kill_9_mid_part_leaves_nothing_visible(tmp_path, rename, monkeypatch):
-    monkeypatch.setattr(rks, "_RENAME_LOCAL", rename)
+    monkeypatch.setattr(rk_location, "_RENAME_LOCAL", rename)
     path = tmp_path / "k.zarr"
     writer = new_store(path)
     data = write_parts(writer, {"00000": (5, 2, 0)})
     script = _KILL_CHILD.format(
-        repo=str(REPO), tests=str(REPO / "tests"), rename=rename, url=str(path)
+        repo=str(REPO), tests=str(Path(__file__).parent), rename=rename, url=str(path)
     )
     child = subprocess.Popen(
         [sys.executable, "-c", script], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
@@ -654,7 +732,7 @@ def test_direct_shard_writer_matches_zarr_bytes(tmp_path, codec):
         dtype="uint8",
         chunks=(1, *samples["raster"].shape[1:]),
         shards=(SHARD, *samples["raster"].shape[1:]),
-        compressors=rks._zarr_compressors(rks.RASTER_CODECS[codec]),
+        compressors=rk_format.zarr_compressors(rks.RASTER_CODECS[codec]),
         fill_value=0,
         config={"write_empty_chunks": True},
     )
@@ -776,7 +854,7 @@ def test_memory_store_round_trip():
         writer.finalize()
         store = rks.open_store(url)
         assert store.parts == ["00000", "00001"]
-        assert store.fast_path_active(0)
+        assert store.compressed_rasters() is not None
         want = expected_samples(data)
         assert len(store) == len(want)
         for i, w in enumerate(want):
@@ -796,14 +874,41 @@ def test_memory_store_round_trip():
             fs.rm(root, recursive=True)
 
 
-def test_raw_chunk_round_trip_equals_get_raster(tmp_path):
+def test_compressed_rasters_round_trip_equals_get_raster(tmp_path):
     writer = new_store(tmp_path / "c.zarr")
     write_parts(writer, {"00000": (SHARD + 2, 2, 3), "00001": (3, 1, 4)})
     store = rks.open_store(writer.url)
-    assert store.is_local and store.raster_chunks_supported()
+    assert store.is_local
+    chunks = store.compressed_rasters()
+    assert chunks is not None and len(chunks) == len(store)
+    assert chunks.raster_shape == store.raster_shape
+    # read in one process, decoded in another: it pickles without open files
+    blobs = [chunks.read(i) for i in range(len(store))]
+    decoder = pickle.loads(pickle.dumps(chunks))
     out = np.empty(store.raster_shape, np.uint8)
-    for i in range(len(store)):
-        part, chunk = store.read_raster_chunk(i)
-        assert chunk is None or len(chunk) < out.nbytes  # compressed, as stored
-        store.decode_raster_chunk(part, chunk, out)
+    for i, blob in enumerate(blobs):
+        assert blob is not None and len(blob) < out.nbytes  # compressed, as stored
+        decoder.decode(blob, out)
         np.testing.assert_array_equal(out, store.get_raster(i))
+    decoder.decode(None, out)  # an empty chunk reads as the fill value
+    assert not out.any()
+    assert chunks.read(-1) == blobs[-1]
+
+
+def test_compressed_rasters_need_one_chunk_format(tmp_path):
+    """Parts whose chunks decode differently cannot share one decoder."""
+    writer = new_store(tmp_path / "m.zarr")
+    samples, _ = write_parts(writer, {"00000": (3, 1, 0), "00001": (2, 1, 1)})["00001"]
+    arr = zarr.open_group(writer.url, mode="r+")["parts/00001"].create_array(
+        "raster",
+        shape=samples["raster"].shape,
+        dtype="uint8",
+        chunks=(1, C, H, W),
+        shards=(SHARD, C, H, W),
+        compressors=None,
+        overwrite=True,
+    )
+    arr[:] = samples["raster"]
+    store = rks.open_store(writer.url)
+    assert store.compressed_rasters() is None
+    assert np.array_equal(store.get_raster(4), samples["raster"][1])

@@ -1,43 +1,25 @@
-"""Data: a dataset over rasterkit stores, a deterministic rank-aware batch sampler, and a
-batch loader that keeps a GPU fed.
+"""The batch loader: batches of a dataset delivered on the training device.
 
-:class:`MotionDataset`
-    Random access over one or several stores (concatenated in the order given).
-    ``ds[i]`` returns ``raster`` (C, H, W) ``torch.uint8`` (never converted to float on
-    the CPU), ``future_xy`` (80, 2) float32 (agent frame, metres), ``future_valid``
-    (80,) bool and ``index`` (the sample's global index over the concatenated stores).
-    :meth:`~MotionDataset.subset`, :meth:`~MotionDataset.subsample` and
-    :meth:`~MotionDataset.split` make deterministic (seeded) subsets; ``split`` can keep
-    all samples of a scenario on the same side (``by="scenario"``).
+:class:`BatchLoader` iterates an :class:`~motioncnn_model.sampler.EpochBatchSampler`'s
+batches of a :class:`~motioncnn_model.dataset.MotionDataset` and yields them on the
+target device: ``raster`` float32 ``uint8 / 255`` (the authors' only normalisation;
+``normalize=False`` keeps uint8), ``future_xy``, ``future_valid`` on the device,
+``index`` on the CPU. Rasters cross the process boundary and the PCIe bus as uint8 and
+are converted on the device.
 
-:class:`EpochBatchSampler`
-    Batches of dataset positions: a permutation seeded by ``(seed, epoch)``, split
-    across ``world_size`` ranks like ``DistributedSampler`` (rank ``r`` takes every
-    ``world_size``-th sample), cut into batches. ``set_epoch(epoch, start=k)`` resumes
-    at batch ``k`` of an epoch, so training continues exactly where a checkpoint was.
-
-:class:`BatchLoader`
-    Iterates the sampler's batches and yields them on the target device: ``raster``
-    float32 ``uint8 / 255`` (the authors' only normalisation; ``normalize=False`` keeps
-    uint8), ``future_xy``, ``future_valid`` on the device, ``index`` on the CPU. Rasters
-    cross the process boundary and the PCIe bus as uint8 and are converted on the device.
-
-How rasters travel (``transport``), as profiled on 2 cores with the real WOMD record
-(``benchmarks/loader.py``): handing a whole uint8 batch (48 x 1.25 MB) from a worker to
-the main process costs more than decoding it (~700 samples/s cap), and so does
-page-faulting a fresh 60 MB buffer per batch. So by default (``"compressed"``)
-DataLoader workers read only the *compressed* zstd inner chunks of the store's shards
-(~10 KB per sample, a ``pread`` each) and the main process decodes them with a thread
-pool (zstd releases the GIL) straight into reused host buffers (on CUDA: pinned memory
-from torch's caching host allocator), in a background thread that overlaps with the
-training step: 2,300-3,100 samples/s with 0-2 workers on 2 cores. ``"packed"`` (used
-when a store cannot hand out its chunks, e.g. a remote fsspec store) decodes in the
-workers and bit-packs the channels that hold only 0/255 (checked per batch, so it is
-lossless for any raster) to ~14 MB per batch, which the GPU unpacks. ``"raw"`` hands
-full uint8 batches (for comparison). All three give identical batches.
-
-Workers open the stores lazily: a :class:`rasterkit.store.Store` pickles without file
-handles and re-opens after a fork, so no zarr or file handle crosses a process boundary.
+How rasters travel (``transport``; profiled with ``benchmarks/loader.py``, figures in
+docs/performance.md). Handing a whole uint8 batch from a worker to the main process
+costs more than decoding it, and so does page-faulting a fresh batch-sized buffer per
+batch. So by default (``"compressed"``) DataLoader workers read only the *compressed*
+inner chunks of the store's shards (a few KB per sample, one read each:
+:meth:`rasterkit.store.Store.compressed_rasters`) and the main process decodes them
+with a thread pool (zstd releases the GIL) straight into reused host buffers (on CUDA:
+pinned memory from torch's caching host allocator), in a background thread that
+overlaps with the training step. ``"packed"`` (used when a store cannot hand out its
+chunks, e.g. a remote fsspec store) decodes in the workers and bit-packs the channels
+that hold only 0/255 (checked per batch, so it is lossless for any raster), which the
+GPU unpacks. ``"raw"`` hands full uint8 batches (for comparison). All three give
+identical batches.
 
 The authors' input transpose: their code feeds ``raster.transpose(2, 1, 0)`` of an
 (H, W, C) image, i.e. (C, W, H), so their network sees x along the rows. This is only a
@@ -56,37 +38,22 @@ on any number of ranks or with any batch size.
 from __future__ import annotations
 
 import contextlib
-import itertools
 import os
-import pickle
 import queue
 import threading
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Iterator, Mapping
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Literal
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset, Sampler
+from torch.utils.data import DataLoader, Dataset
 
-from rasterkit.store import Store, open_store
+from motioncnn_model.dataset import MotionDataset, StoreRasters
+from motioncnn_model.sampler import EpochBatchSampler
 
-__all__ = [
-    "META_FIELDS",
-    "TRANSPORTS",
-    "BatchLoader",
-    "EpochBatchSampler",
-    "MotionDataset",
-    "as_stores",
-    "pack_masks",
-    "resolve_device",
-    "unpack_masks",
-]
+__all__ = ["TRANSPORTS", "BatchLoader", "pack_masks", "resolve_device", "unpack_masks"]
 
-StoreLike = str | os.PathLike[str] | Store
-#: Per-sample metadata kept by the dataset (besides the targets).
-META_FIELDS = ("object_id", "scenario_id", "agent_type", "current_xy", "yaw")
-_TARGET_FIELDS = ("future_xy", "future_valid")
 TRANSPORTS = ("auto", "compressed", "packed", "raw")
 Transport = Literal["auto", "compressed", "packed", "raw"]
 
@@ -96,377 +63,6 @@ def resolve_device(device: str | torch.device | None = "auto") -> torch.device:
     if device is None or (isinstance(device, str) and device == "auto"):
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     return torch.device(device)
-
-
-def as_stores(stores: StoreLike | Sequence[StoreLike]) -> list[Store]:
-    """Open every path or URL in ``stores`` (a Store is kept as it is)."""
-    if isinstance(stores, (str, os.PathLike, Store)):
-        stores = [stores]
-    return [s if isinstance(s, Store) else open_store(s) for s in stores]
-
-
-# ----------------------------------------------------------------------------- reading
-
-
-class _Rasters:
-    """Reads rasters of global indices from concatenated stores. Holds only the stores
-    and offsets (cheap to pickle, no caches), so it is what travels to workers."""
-
-    def __init__(self, stores: list[Store], offsets: np.ndarray, shape: tuple[int, int, int]):
-        self.stores = stores
-        self.offsets = offsets
-        self.shape = shape
-
-    def locate(self, gidx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        k = np.searchsorted(self.offsets, gidx, side="right") - 1
-        return k, gidx - self.offsets[k]
-
-    def read(self, gidx: np.ndarray, out: np.ndarray) -> None:
-        """Decode the rasters of ``gidx`` into ``out`` (B, C, H, W) uint8."""
-        ks, local = self.locate(gidx)
-        for n, (k, j) in enumerate(zip(ks.tolist(), local.tolist())):
-            self.stores[k].get_raster(j, out[n])
-
-    # -- the compressed-chunk path (see _chunks_supported)
-
-    def fetch_chunks(self, gidx: np.ndarray) -> dict[str, Any]:
-        """The compressed inner chunks of ``gidx``, without decoding them."""
-        ks, local = self.locate(gidx)
-        parts = np.empty(len(gidx), np.int32)
-        sizes = np.empty(len(gidx), np.int64)
-        blobs: list[bytes] = []
-        for n, (k, j) in enumerate(zip(ks.tolist(), local.tolist())):
-            p, blob = self.stores[k].read_raster_chunk(j)
-            parts[n] = p
-            sizes[n] = -1 if blob is None else len(blob)
-            blobs.append(blob or b"")
-        return {
-            "store": ks.astype(np.int32),
-            "part": parts,
-            "sizes": sizes,
-            "data": b"".join(blobs),
-        }
-
-    def decode_chunks(
-        self,
-        chunks: Mapping[str, Any],
-        out: np.ndarray,
-        pool: ThreadPoolExecutor | None = None,
-        n_threads: int = 1,
-    ) -> None:
-        """Decode what :meth:`fetch_chunks` returned into ``out``."""
-        sizes = chunks["sizes"]
-        ends = np.cumsum(np.maximum(sizes, 0))
-        starts = ends - np.maximum(sizes, 0)
-        data = chunks["data"]
-        stores = self.stores
-        ks, ps = chunks["store"].tolist(), chunks["part"].tolist()
-
-        def run(lo: int, hi: int) -> None:
-            for n in range(lo, hi):
-                blob = None if sizes[n] < 0 else data[starts[n] : ends[n]]
-                stores[ks[n]].decode_raster_chunk(ps[n], blob, out[n])
-
-        b = len(sizes)
-        if pool is None or n_threads < 2 or b < 4:
-            run(0, b)
-            return
-        n_split = min(n_threads, b)
-        cuts = np.linspace(0, b, n_split + 1).astype(int)
-        for f in [pool.submit(run, int(lo), int(hi)) for lo, hi in itertools.pairwise(cuts)]:
-            f.result()
-
-
-def _chunks_supported(store: Store) -> bool:
-    """Whether ``store`` should hand out compressed raster chunks: a local store whose
-    parts are all read by its direct shard decoder (remote stores use "packed")."""
-    return store.is_local and store.raster_chunks_supported()
-
-
-# ----------------------------------------------------------------------------- dataset
-
-
-class MotionDataset(Dataset):
-    """Samples of one or several rasterkit stores, concatenated (see the module doc).
-
-    Args:
-        stores: store paths/URLs or opened :class:`~rasterkit.store.Store` objects.
-        indices: global indices (over the concatenated stores) this dataset exposes, in
-            order; default all.
-
-    Targets and metadata (``future_xy``, ``future_valid`` and :data:`META_FIELDS`,
-    about 0.7 KB per sample) are read once per store on first use and shared by
-    subsets; rasters are read on demand.
-    """
-
-    def __init__(
-        self,
-        stores: StoreLike | Sequence[StoreLike],
-        indices: Sequence[int] | np.ndarray | None = None,
-        *,
-        _fields: dict[str, np.ndarray] | None = None,
-    ) -> None:
-        self.stores = as_stores(stores)
-        if not self.stores:
-            raise ValueError("at least one store is needed")
-        shapes = {s.raster_shape for s in self.stores}
-        if len(shapes) != 1:
-            raise ValueError(f"stores have different raster shapes: {sorted(shapes)}")
-        names = {tuple(s.channel_names) for s in self.stores}
-        if len(names) != 1:
-            raise ValueError("stores have different raster channels; they cannot be mixed")
-        sizes = [len(s) for s in self.stores]
-        self.offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
-        self.total = int(self.offsets[-1])
-        if indices is None:
-            self.indices = np.arange(self.total, dtype=np.int64)
-        else:
-            idx = np.asarray(indices, dtype=np.int64).reshape(-1)
-            if idx.size and (idx.min() < 0 or idx.max() >= self.total):
-                raise IndexError(f"indices out of range for {self.total} samples")
-            self.indices = idx
-        self._fields = _fields
-        self._rasters = _Rasters(self.stores, self.offsets, self.raster_shape)
-
-    # -- description
-
-    @property
-    def raster_shape(self) -> tuple[int, int, int]:
-        """(C, H, W) of every raster."""
-        return self.stores[0].raster_shape
-
-    @property
-    def channel_names(self) -> list[str]:
-        """Raster channel names."""
-        return self.stores[0].channel_names
-
-    def __len__(self) -> int:
-        return int(self.indices.shape[0])
-
-    def __repr__(self) -> str:
-        return f"<MotionDataset {len(self)} of {self.total} samples in {len(self.stores)} stores>"
-
-    def provenance(self) -> list[dict[str, Any]]:
-        """Per store: url, number of samples and the store's root attributes (what it
-        was converted from and how), for run configs."""
-        out = []
-        for s in self.stores:
-            attrs = s.attrs
-            attrs.pop("schema", None)
-            out.append({"url": s.url, "n_samples": len(s), "attrs": attrs})
-        return out
-
-    # -- fields
-
-    @property
-    def fields(self) -> dict[str, np.ndarray]:
-        """Targets and :data:`META_FIELDS` of *all* samples, by global index."""
-        if self._fields is None:
-            parts: dict[str, list[np.ndarray]] = {k: [] for k in (*_TARGET_FIELDS, *META_FIELDS)}
-            for s in self.stores:
-                # A pickled copy has no caches, so the store's own cache of every small
-                # field is not kept alive beside ours.
-                fresh = pickle.loads(pickle.dumps(s))
-                sf = fresh.sample_fields
-                for k in parts:
-                    parts[k].append(sf[k])
-                del fresh, sf
-            self._fields = {k: np.concatenate(v) for k, v in parts.items()}
-        return self._fields
-
-    def metadata(
-        self, positions: Sequence[int] | np.ndarray | None = None
-    ) -> dict[str, np.ndarray]:
-        """:data:`META_FIELDS` and ``index`` of the samples at ``positions`` (default all)."""
-        gidx = self.indices if positions is None else self.indices[np.asarray(positions)]
-        f = self.fields
-        out = {k: f[k][gidx] for k in META_FIELDS}
-        out["index"] = gidx.copy()
-        return out
-
-    # -- reading
-
-    def read_batch(
-        self, positions: Sequence[int] | np.ndarray, out: np.ndarray | None = None
-    ) -> dict[str, np.ndarray]:
-        """Samples at ``positions`` as numpy: ``raster`` (B, C, H, W) uint8 (decoded into
-        ``out`` if given), ``future_xy``, ``future_valid``, ``index`` (global)."""
-        pos = np.asarray(positions, dtype=np.int64).reshape(-1)
-        gidx = self.indices[pos]
-        if out is None:
-            out = np.empty((len(gidx), *self.raster_shape), np.uint8)
-        self._rasters.read(gidx, out)
-        f = self.fields
-        return {
-            "raster": out,
-            "future_xy": f["future_xy"][gidx],
-            "future_valid": f["future_valid"][gidx],
-            "index": gidx,
-        }
-
-    def __getitem__(self, position: int) -> dict[str, Any]:
-        b = self.read_batch([int(position)])
-        return {
-            "raster": torch.from_numpy(b["raster"][0]),
-            "future_xy": torch.from_numpy(b["future_xy"][0]),
-            "future_valid": torch.from_numpy(b["future_valid"][0]),
-            "index": int(b["index"][0]),
-        }
-
-    def __getitems__(self, positions: Sequence[int]) -> list[dict[str, Any]]:
-        """Batch-level read for a plain ``DataLoader(batch_size=...)`` (one call per
-        batch instead of one per sample); returns the samples for its collate_fn."""
-        b = self.read_batch(positions)
-        raster = torch.from_numpy(b["raster"])
-        xy, valid = torch.from_numpy(b["future_xy"]), torch.from_numpy(b["future_valid"])
-        return [
-            {"raster": raster[n], "future_xy": xy[n], "future_valid": valid[n], "index": int(g)}
-            for n, g in enumerate(b["index"].tolist())
-        ]
-
-    # -- subsets
-
-    def subset(self, positions: Sequence[int] | np.ndarray) -> MotionDataset:
-        """The samples at ``positions`` of this dataset, in that order."""
-        pos = np.asarray(positions, dtype=np.int64).reshape(-1)
-        if pos.size and (pos.min() < -len(self) or pos.max() >= len(self)):
-            raise IndexError(f"positions out of range for {len(self)} samples")
-        return MotionDataset(self.stores, self.indices[pos], _fields=self._fields)
-
-    def subsample(
-        self, fraction: float | None = None, *, n: int | None = None, seed: int = 0
-    ) -> MotionDataset:
-        """A deterministic random subset of ``fraction`` of the samples (or ``n`` of them),
-        kept in dataset order."""
-        if (fraction is None) == (n is None):
-            raise ValueError("give exactly one of fraction and n")
-        if fraction is not None:
-            if not 0.0 <= fraction <= 1.0:
-                raise ValueError("fraction must be in [0, 1]")
-            n = round(fraction * len(self))
-        assert n is not None
-        n = min(max(int(n), 0), len(self))
-        pick = np.random.default_rng([int(seed), 0x5EED]).choice(len(self), n, replace=False)
-        return self.subset(np.sort(pick))
-
-    def split(
-        self,
-        fractions: Sequence[float],
-        *,
-        seed: int = 0,
-        by: Literal["sample", "scenario"] = "sample",
-    ) -> list[MotionDataset]:
-        """Disjoint random subsets with about the given fractions (summing to at most 1;
-        leftover samples are in no subset), each in dataset order. ``by="scenario"``
-        splits whole scenarios (no scenario on two sides; fractions then count
-        scenarios). Deterministic for a seed."""
-        fr = np.asarray(fractions, dtype=np.float64)
-        if fr.ndim != 1 or (fr < 0).any() or fr.sum() > 1.0 + 1e-9:
-            raise ValueError("fractions must be non-negative and sum to at most 1")
-        rng = np.random.default_rng([int(seed), 0x5B17])
-        if by == "sample":
-            group = np.arange(len(self))
-        elif by == "scenario":
-            sid = self.fields["scenario_id"][self.indices]
-            _, group = np.unique(sid, return_inverse=True)
-        else:
-            raise ValueError("by must be 'sample' or 'scenario'")
-        n_groups = int(group.max()) + 1 if len(group) else 0
-        order = rng.permutation(n_groups)
-        cuts = np.floor(np.cumsum(np.concatenate([[0.0], fr])) * n_groups + 1e-9).astype(int)
-        side = np.full(n_groups, -1, dtype=np.int64)
-        for s, (lo, hi) in enumerate(itertools.pairwise(cuts)):
-            side[order[lo:hi]] = s
-        sample_side = side[group]
-        return [self.subset(np.nonzero(sample_side == s)[0]) for s in range(len(fr))]
-
-
-# ----------------------------------------------------------------------------- sampler
-
-
-class EpochBatchSampler(Sampler):
-    """Deterministic batches of dataset positions, epoch-aware and rank-split.
-
-    Epoch ``e`` uses the permutation of ``numpy.random.default_rng([seed, e])`` (or the
-    identity without ``shuffle``). Rank ``r`` of ``world_size`` takes every
-    ``world_size``-th sample of it starting at ``r``; with ``drop_last`` (training) each
-    rank takes the same number of whole batches (the tail is dropped), without it
-    (evaluation) every sample goes to exactly one rank and the last batch may be short.
-    Iterating yields the batches of the current epoch from ``start``
-    (:meth:`set_epoch`).
-    """
-
-    def __init__(
-        self,
-        n: int,
-        batch_size: int,
-        *,
-        shuffle: bool = True,
-        seed: int = 0,
-        drop_last: bool = True,
-        rank: int = 0,
-        world_size: int = 1,
-    ) -> None:
-        if batch_size < 1:
-            raise ValueError("batch_size must be >= 1")
-        if world_size < 1 or not 0 <= rank < world_size:
-            raise ValueError(f"bad rank {rank} of world size {world_size}")
-        self.n = int(n)
-        self.batch_size = int(batch_size)
-        self.shuffle = shuffle
-        self.seed = int(seed)
-        self.drop_last = drop_last
-        self.rank = int(rank)
-        self.world_size = int(world_size)
-        self.epoch = 0
-        self.start = 0
-
-    def order(self, epoch: int) -> np.ndarray:
-        """This rank's sample positions for ``epoch``, in order."""
-        if self.shuffle:
-            perm = np.random.default_rng([self.seed, int(epoch)]).permutation(self.n)
-        else:
-            perm = np.arange(self.n)
-        mine = perm[self.rank :: self.world_size]
-        if self.drop_last:
-            per_rank = self.n // self.world_size
-            mine = mine[: per_rank - per_rank % self.batch_size]
-        return mine
-
-    def batches(self, epoch: int) -> list[np.ndarray]:
-        """This rank's batches for ``epoch``."""
-        mine = self.order(epoch)
-        b = self.batch_size
-        return [mine[i : i + b] for i in range(0, len(mine), b)]
-
-    def batches_per_epoch(self) -> int:
-        """Number of batches of one epoch on this rank."""
-        if self.drop_last:
-            return (self.n // self.world_size) // self.batch_size
-        mine = len(range(self.rank, self.n, self.world_size))
-        return -(-mine // self.batch_size)
-
-    def set_epoch(self, epoch: int, start: int = 0) -> None:
-        """Iterate epoch ``epoch`` from its batch ``start`` next."""
-        self.epoch = int(epoch)
-        self.start = int(start)
-
-    def __iter__(self) -> Iterator[list[int]]:
-        for batch in self.batches(self.epoch)[self.start :]:
-            yield batch.tolist()
-
-    def __len__(self) -> int:
-        return max(self.batches_per_epoch() - self.start, 0)
-
-    def state_dict(self) -> dict[str, int]:
-        """Epoch and start batch (what :meth:`set_epoch` takes)."""
-        return {"epoch": self.epoch, "start": self.start, "seed": self.seed}
-
-    def load_state_dict(self, state: Mapping[str, int]) -> None:
-        """Restore :meth:`state_dict` (the seed must match)."""
-        if int(state.get("seed", self.seed)) != self.seed:
-            raise ValueError(f"sampler seed {state['seed']} saved, {self.seed} now")
-        self.set_epoch(int(state["epoch"]), int(state["start"]))
 
 
 # --------------------------------------------------------------------------- transport
@@ -543,7 +139,7 @@ class _RasterSource(Dataset):
     """What the DataLoader (and its workers) run: one batch of dataset positions -> a
     raster payload for the main process."""
 
-    def __init__(self, rasters: _Rasters, indices: np.ndarray, transport: str):
+    def __init__(self, rasters: StoreRasters, indices: np.ndarray, transport: str):
         self.rasters = rasters
         self.indices = indices
         self.transport = transport
@@ -558,7 +154,7 @@ class _RasterSource(Dataset):
     def __getitem__(self, positions: list[int]) -> dict[str, Any]:
         gidx = self.indices[np.asarray(positions, dtype=np.int64)]
         if self.transport == "compressed":
-            return {"kind": "compressed", "index": gidx, **self.rasters.fetch_chunks(gidx)}
+            return {"kind": "compressed", "index": gidx, **self.rasters.fetch_compressed(gidx)}
         shape = (len(gidx), *self.rasters.shape)
         if self.transport == "raw":  # a new array: it leaves this process
             raster = np.empty(shape, np.uint8)
@@ -703,7 +299,7 @@ class BatchLoader:
         self.sampler = sampler
         self.device = resolve_device(device)
         self.num_workers = int(num_workers)
-        supported = all(_chunks_supported(s) for s in dataset.stores)
+        supported = dataset.rasters.compressed_supported()
         if transport == "auto":
             transport = "compressed" if supported else ("packed" if num_workers else "raw")
         elif transport == "compressed" and not supported:
@@ -722,7 +318,7 @@ class BatchLoader:
         if self.mirror_p > 0:
             _check_mirror(dataset)
         dataset.fields  # noqa: B018 - load targets before workers fork (shared copy-on-write)
-        self._source = _RasterSource(dataset._rasters, dataset.indices, self.transport)
+        self._source = _RasterSource(dataset.rasters, dataset.indices, self.transport)
         self._loader = DataLoader(
             self._source,
             sampler=sampler,
@@ -793,7 +389,7 @@ class BatchLoader:
             handle, view = self._host_raster(len(gidx), stop)
             if self._pool is None and self.decode_threads > 1:
                 self._pool = ThreadPoolExecutor(self.decode_threads, "motioncnn-decode")
-            self.dataset._rasters.decode_chunks(payload, view, self._pool, self.decode_threads)
+            self.dataset.rasters.decode_compressed(payload, view, self._pool, self.decode_threads)
             out["raster"], out["buffer"] = torch.from_numpy(view), handle
         elif kind == "packed" and self.device.type == "cpu":
             handle, view = self._host_raster(len(gidx), stop)

@@ -1,0 +1,76 @@
+"""The rasterkit store: layout, writer and reader of converted rasters (zarr v3).
+
+This package is the one place that knows the on-disk format (documented in
+``docs/store-format.md``). A conversion produces one zarr v3 group::
+
+    OUTPUT.zarr/
+      zarr.json                 root group; attributes describe the whole store
+      parts/
+        zarr.json               group
+        00017/                  one committed part per input shard (source index)
+          zarr.json             group; attributes: complete, n_samples, n_scenes, attrs;
+                                the commit marker (written last, or renamed into place)
+          raster/               (N, C, H, W) uint8, sharded, one sample per inner chunk
+          future_xy/ ...        other per-sample arrays, one chunk each
+          scenario_id/ ...      per-scene arrays
+        .tmp-00018-1a2b3c4d/    a part being written (never read)
+
+Modules, one concern each:
+
+* :mod:`~rasterkit.store.format`: the format itself: the schema (:data:`SCHEMA`),
+  raster codecs, part names, format constants, field validation and the rule that
+  says which parts are committed.
+* :mod:`~rasterkit.store.location`: where a store lives (a local directory or an
+  fsspec URL) and the file operations on it.
+* :mod:`~rasterkit.store.writer`: :func:`create_store` (the coordinator) makes the
+  root group, or resumes a store, and returns a :class:`StoreWriter`; workers call
+  :func:`write_part` (or :class:`PartWriter` to stream a large part shard by shard)
+  with the store's URL; the coordinator then calls :meth:`StoreWriter.record_part`
+  and finally :meth:`StoreWriter.finalize`.
+* :mod:`~rasterkit.store.reader`: :func:`open_store` returns a :class:`Store`, a
+  random-access sequence of sample dicts; :meth:`Store.compressed_rasters` hands
+  loaders the rasters as stored (:class:`CompressedRasters`).
+* :mod:`~rasterkit.store.parts`: the reader's per-part handle (arrays, small fields,
+  rasters, shard index cache, file descriptors).
+* :mod:`~rasterkit.store.shards`: the hand-written decoder of the zarr v3 sharded
+  raster arrays, which reads one sample without zarr indexing.
+"""
+
+from rasterkit.store.format import (
+    COMPLETE_KEY,
+    DEFAULT_RASTER_CODEC,
+    DEFAULT_SHARD_SAMPLES,
+    FORMAT_NAME,
+    FORMAT_VERSION,
+    N_AGENT_SLOTS,
+    RASTER_CODECS,
+    SCHEMA,
+    TMP_PREFIX,
+    FieldSpec,
+    part_name,
+    validate_fields,
+)
+from rasterkit.store.reader import CompressedRasters, Store, open_store
+from rasterkit.store.writer import PartWriter, StoreWriter, create_store, write_part
+
+__all__ = [
+    "COMPLETE_KEY",
+    "DEFAULT_RASTER_CODEC",
+    "DEFAULT_SHARD_SAMPLES",
+    "FORMAT_NAME",
+    "FORMAT_VERSION",
+    "N_AGENT_SLOTS",
+    "RASTER_CODECS",
+    "SCHEMA",
+    "TMP_PREFIX",
+    "CompressedRasters",
+    "FieldSpec",
+    "PartWriter",
+    "Store",
+    "StoreWriter",
+    "create_store",
+    "open_store",
+    "part_name",
+    "validate_fields",
+    "write_part",
+]

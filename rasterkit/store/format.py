@@ -1,0 +1,401 @@
+"""The on-disk format of a rasterkit store: schema, codecs, names and the commit rule.
+
+Everything that fixes what the bytes of a store are lives here, so that the writer
+(:mod:`rasterkit.store.writer`) and the reader (:mod:`rasterkit.store.reader`)
+cannot disagree: the declared fields of a part (:data:`SCHEMA`), the raster codecs
+(:data:`RASTER_CODECS`) with their zarr and numcodecs forms, the names of groups
+and parts, and which parts count as committed (:func:`committed_parts`).
+docs/store-format.md describes the same format for readers of other languages.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numcodecs
+import numcodecs.blosc
+import numcodecs.zstd
+import numpy as np
+from zarr.codecs import BloscCodec, ZstdCodec
+
+from rasterkit.errors import StoreError
+from rasterkit.store.location import Location
+
+__all__ = [
+    "COMPLETE_KEY",
+    "DEFAULT_RASTER_CODEC",
+    "DEFAULT_SHARD_SAMPLES",
+    "FORMAT_NAME",
+    "FORMAT_VERSION",
+    "N_AGENT_SLOTS",
+    "PARTS_GROUP",
+    "RASTER_CODECS",
+    "SCENE_CHUNK",
+    "SCHEMA",
+    "TMP_PREFIX",
+    "FieldSpec",
+    "PartInfo",
+    "chunk_encoder",
+    "committed_part",
+    "committed_parts",
+    "part_name",
+    "read_root_attrs",
+    "resolve_codec",
+    "validate_fields",
+    "zarr_compressors",
+]
+
+FORMAT_NAME = "rasterkit.store"
+FORMAT_VERSION = 1
+
+PARTS_GROUP = "parts"
+#: The commit-marker file that rasterkit wrote beside a part's ``zarr.json`` before
+#: the part group's own ``zarr.json`` became the marker. Parts that have one still
+#: read (their ``zarr.json`` says ``complete: true`` as well); new parts have none.
+COMPLETE_KEY = "_COMPLETE"
+TMP_PREFIX = ".tmp-"
+
+#: Agent slots per scene in the per-scene ground-truth arrays (WOMD tf.Example: 128).
+N_AGENT_SLOTS = 128
+#: Samples per raster shard (one file); see docs/store-format.md for the measurement.
+DEFAULT_SHARD_SAMPLES = 256
+#: Scenes per inner chunk of the sharded per-scene ground-truth arrays.
+SCENE_CHUNK = 16
+
+#: Named raster codecs (the inner-chunk compressor of the sharded raster array).
+RASTER_CODECS: dict[str, dict[str, Any]] = {
+    "zstd-1": {"name": "zstd", "level": 1},
+    "zstd-3": {"name": "zstd", "level": 3},
+    "blosc-zstd-bitshuffle": {
+        "name": "blosc",
+        "cname": "zstd",
+        "clevel": 1,
+        "shuffle": "bitshuffle",
+        "blocksize": 262144,
+    },
+    "blosc-lz4-bitshuffle": {
+        "name": "blosc",
+        "cname": "lz4",
+        "clevel": 5,
+        "shuffle": "bitshuffle",
+        "blocksize": 262144,
+    },
+    "none": {"name": "none"},
+}
+DEFAULT_RASTER_CODEC = "zstd-3"
+#: The compressor of every array but the raster.
+SMALL_ARRAY_CODEC = {"name": "zstd", "level": 3}
+
+PART_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")
+#: A shard index entry (offset and size) of this value marks an empty inner chunk.
+MAX_U64 = 2**64 - 1
+
+
+# --------------------------------------------------------------------------- schema
+
+
+@dataclass(frozen=True)
+class FieldSpec:
+    """One array of a part: dtype, per-item shape, level and meaning.
+
+    ``shape`` is the shape of one item (one sample or one scene); entries may be
+    the symbols ``"C"``, ``"H"``, ``"W"`` (from the raster spec) or ``"A"`` (agent
+    slots). ``dtype`` is a numpy dtype string, or ``"str"`` for text.
+    """
+
+    dtype: str
+    shape: tuple[int | str, ...]
+    level: str  # "sample" or "scene"
+    description: str
+
+    def item_shape(self, dims: Mapping[str, int]) -> tuple[int, ...]:
+        """The per-item shape with the symbols resolved from ``dims``."""
+        return tuple(dims[s] if isinstance(s, str) else int(s) for s in self.shape)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The JSON form stored in the root attributes."""
+        return {
+            "dtype": self.dtype,
+            "shape": list(self.shape),
+            "level": self.level,
+            "description": self.description,
+        }
+
+
+#: The declared content of every part. Writers must give exactly these fields with
+#: exactly these dtypes and shapes (no casting); readers return them unchanged.
+SCHEMA: dict[str, FieldSpec] = {
+    # per sample (N)
+    "raster": FieldSpec(
+        "uint8",
+        ("C", "H", "W"),
+        "sample",
+        "agent-centric raster, channels first (map channels background 255, masks 0/255)",
+    ),
+    "future_xy": FieldSpec(
+        "float32", (80, 2), "sample", "future positions t=0.1..8.0 s, agent frame, metres"
+    ),
+    "future_valid": FieldSpec("bool", (80,), "sample", "validity of future_xy"),
+    "history_xy": FieldSpec(
+        "float32", (11, 2), "sample", "past and current positions t=-1.0..0 s, agent frame, metres"
+    ),
+    "history_valid": FieldSpec("bool", (11,), "sample", "validity of history_xy"),
+    "current_xy": FieldSpec(
+        "float32", (2,), "sample", "current position c in world metres (world = R(yaw) local + c)"
+    ),
+    "yaw": FieldSpec("float32", (), "sample", "current heading (rad, world frame)"),
+    "velocity": FieldSpec("float32", (2,), "sample", "current velocity (m/s, world frame)"),
+    "length": FieldSpec("float32", (), "sample", "current box length (m)"),
+    "width": FieldSpec("float32", (), "sample", "current box width (m)"),
+    "object_id": FieldSpec("int64", (), "sample", "WOMD state/id of the agent"),
+    "agent_type": FieldSpec(
+        "int8", (), "sample", "WOMD type: 0 unset, 1 vehicle, 2 pedestrian, 3 cyclist, 4 other"
+    ),
+    "scene_index": FieldSpec("int32", (), "sample", "index into this part's per-scene arrays"),
+    "record_index": FieldSpec("int32", (), "sample", "record position in the source shard"),
+    "agent_slot": FieldSpec("int16", (), "sample", "agent slot (0..A-1) in the scene"),
+    # per scene (S)
+    "scenario_id": FieldSpec("str", (), "scene", "WOMD scenario/id"),
+    "gt_trajectory": FieldSpec(
+        "float32",
+        ("A", 91, 7),
+        "scene",
+        "all agents, all 91 steps: x, y, length, width, heading, velocity_x, velocity_y",
+    ),
+    "gt_valid": FieldSpec("bool", ("A", 91), "scene", "validity of gt_trajectory"),
+    "gt_object_id": FieldSpec("int64", ("A",), "scene", "state/id per agent slot"),
+    "gt_object_type": FieldSpec("int8", ("A",), "scene", "state/type per agent slot"),
+}
+
+SAMPLE_FIELDS: tuple[str, ...] = tuple(k for k, f in SCHEMA.items() if f.level == "sample")
+SCENE_FIELDS: tuple[str, ...] = tuple(k for k, f in SCHEMA.items() if f.level == "scene")
+#: Per-sample fields other than the raster: one chunk per part, read whole.
+SMALL_SAMPLE_FIELDS: tuple[str, ...] = tuple(k for k in SAMPLE_FIELDS if k != "raster")
+#: Per-scene fields stored sharded, :data:`SCENE_CHUNK` scenes per inner chunk.
+SHARDED_SCENE_FIELDS = ("gt_trajectory", "gt_valid")
+#: Per-scene fields stored as one chunk per part.
+SMALL_SCENE_FIELDS: tuple[str, ...] = tuple(
+    k for k in SCENE_FIELDS if k not in SHARDED_SCENE_FIELDS
+)
+
+
+def part_name(source_index: int, width: int = 5) -> str:
+    """The part name of input shard number ``source_index`` (zero padded, e.g. ``00017``)."""
+    if source_index < 0:
+        raise ValueError(f"source index must be >= 0, got {source_index}")
+    return f"{source_index:0{width}d}"
+
+
+def validate_fields(
+    data: Mapping[str, Any], level: str, dims: Mapping[str, int]
+) -> tuple[dict[str, np.ndarray], int]:
+    """Check ``data`` against :data:`SCHEMA` at ``level`` ("sample" or "scene").
+
+    Returns the arrays (strings normalised to a numpy ``str`` array, nothing else
+    copied or cast) and the common leading length. Raises :class:`StoreError`
+    naming the field on a missing or unknown field, a wrong dtype, a wrong per-item
+    shape or inconsistent lengths.
+    """
+    names = [k for k, f in SCHEMA.items() if f.level == level]
+    missing = [k for k in names if k not in data]
+    unknown = [k for k in data if k not in names]
+    if missing or unknown:
+        parts = []
+        if missing:
+            parts.append(f"missing {', '.join(missing)}")
+        if unknown:
+            parts.append(f"unknown {', '.join(map(str, unknown))}")
+        raise StoreError(f"{level} fields do not match the store schema: {'; '.join(parts)}")
+    out: dict[str, np.ndarray] = {}
+    length: int | None = None
+    for name in names:
+        arr = _field_array(name, SCHEMA[name], data[name])
+        want = SCHEMA[name].item_shape(dims)
+        if arr.ndim != 1 + len(want) or tuple(arr.shape[1:]) != want:
+            raise StoreError(
+                f"field {name!r}: shape {tuple(arr.shape)} where the schema says "
+                f"(n, {', '.join(map(str, want))})".replace(", )", ")")
+            )
+        if length is None:
+            length = int(arr.shape[0])
+        elif arr.shape[0] != length:
+            raise StoreError(
+                f"{level} fields have different lengths: {name!r} has {arr.shape[0]}, "
+                f"{names[0]!r} has {length}"
+            )
+        out[name] = arr
+    return out, int(length or 0)
+
+
+def _field_array(name: str, spec: FieldSpec, value: Any) -> np.ndarray:
+    """``value`` as the array field ``name`` stores, or :class:`StoreError` on a wrong type."""
+    if spec.dtype == "str":
+        return _as_str_array(name, value)
+    if not isinstance(value, np.ndarray):
+        raise StoreError(
+            f"field {name!r}: expected a numpy array of {spec.dtype}, got {type(value).__name__}"
+        )
+    if value.dtype != np.dtype(spec.dtype):
+        raise StoreError(
+            f"field {name!r}: dtype {value.dtype} where the schema says {spec.dtype} "
+            "(no implicit casting)"
+        )
+    return value
+
+
+def _as_str_array(name: str, value: Any) -> np.ndarray:
+    if isinstance(value, np.ndarray):
+        if value.size == 0 and value.ndim == 1:
+            return np.zeros((0,), dtype="U1")
+        if value.dtype.kind == "U":
+            return value
+        if value.dtype.kind in "OT":
+            items = value.tolist()
+        else:
+            raise StoreError(f"field {name!r}: expected strings, got dtype {value.dtype}")
+    elif isinstance(value, (list, tuple)):
+        items = list(value)
+    else:
+        raise StoreError(f"field {name!r}: expected an array of str, got {type(value).__name__}")
+    if not all(isinstance(s, str) for s in items):
+        raise StoreError(f"field {name!r}: every item must be a str")
+    return np.array(items, dtype=str) if items else np.zeros((0,), dtype="U1")
+
+
+# --------------------------------------------------------------------------- codecs
+
+
+def resolve_codec(codec: str | Mapping[str, Any]) -> dict[str, Any]:
+    """The raster codec config stored in the root attributes, from a preset name of
+    :data:`RASTER_CODECS` (recorded as ``preset``) or a config dict."""
+    if isinstance(codec, str):
+        if codec not in RASTER_CODECS:
+            raise StoreError(f"unknown raster codec {codec!r} (known: {', '.join(RASTER_CODECS)})")
+        out = dict(RASTER_CODECS[codec])
+        out["preset"] = codec
+        return out
+    out = dict(codec)
+    if out.get("name") not in ("zstd", "blosc", "none"):
+        raise StoreError(f"raster codec must be zstd, blosc or none, got {out.get('name')!r}")
+    return out
+
+
+def zarr_compressors(codec: Mapping[str, Any]) -> list[Any] | None:
+    """The zarr compressors of a codec config (None for ``none``)."""
+    name = codec["name"]
+    if name == "none":
+        return None
+    if name == "zstd":
+        return [ZstdCodec(level=int(codec.get("level", 1)), checksum=False)]
+    return [
+        BloscCodec(
+            cname=codec.get("cname", "zstd"),
+            clevel=int(codec.get("clevel", 5)),
+            shuffle=codec.get("shuffle", "bitshuffle"),
+            typesize=1,
+            blocksize=int(codec.get("blocksize", 0)),
+        )
+    ]
+
+
+def chunk_encoder(codec: Mapping[str, Any]) -> Callable[[np.ndarray], bytes]:
+    """bytes of one inner chunk, as zarr's sharding codec encodes it with ``codec``."""
+    name = codec["name"]
+    if name == "none":
+        return lambda a: a.tobytes()
+    if name == "zstd":
+        zstd = numcodecs.zstd.Zstd(level=int(codec.get("level", 1)), checksum=False)
+        return lambda a: bytes(zstd.encode(a))
+    if name == "blosc":
+        blosc = numcodecs.blosc.Blosc(
+            cname=codec.get("cname", "zstd"),
+            clevel=int(codec.get("clevel", 5)),
+            shuffle={"noshuffle": 0, "shuffle": 1, "bitshuffle": 2}[
+                codec.get("shuffle", "bitshuffle")
+            ],
+            blocksize=int(codec.get("blocksize", 0)),
+        )
+        return lambda a: bytes(blosc.encode(a))
+    raise StoreError(f"unknown raster codec {name!r}")
+
+
+# -------------------------------------------------------------- root and parts
+
+
+def read_root_attrs(loc: Location) -> dict[str, Any]:
+    """The root group's attributes, checked to be a rasterkit store of a known version."""
+    try:
+        meta = loc.read_json("zarr.json")
+    except FileNotFoundError:
+        raise StoreError(f"{loc.url}: not a rasterkit store (no zarr.json)") from None
+    except (OSError, ValueError) as exc:
+        raise StoreError(f"{loc.url}: unreadable root metadata: {exc}") from exc
+    if meta.get("zarr_format") != 3 or meta.get("node_type") != "group":
+        raise StoreError(f"{loc.url}: not a zarr v3 group")
+    attrs = meta.get("attributes") or {}
+    if attrs.get("format") != FORMAT_NAME:
+        raise StoreError(
+            f"{loc.url}: not a rasterkit store (format attribute {attrs.get('format')!r})"
+        )
+    version = attrs.get("format_version")
+    if version != FORMAT_VERSION:
+        raise StoreError(
+            f"{loc.url}: store format version {version!r}; this rasterkit reads "
+            f"version {FORMAT_VERSION}"
+        )
+    return attrs
+
+
+@dataclass(frozen=True)
+class PartInfo:
+    """A committed part: its name and sizes, as its group metadata states them."""
+
+    name: str
+    n_samples: int
+    n_scenes: int
+
+
+def part_meta_key(name: str) -> str:
+    """The key of part ``name``'s group metadata: the part's commit marker."""
+    return f"{PARTS_GROUP}/{name}/zarr.json"
+
+
+def _part_info(name: str, blob: bytes) -> PartInfo | None:
+    """The part, if ``blob`` (its group ``zarr.json``) says it is complete."""
+    try:
+        meta = json.loads(blob)
+        attrs = meta.get("attributes") or {}
+        if meta.get("node_type") != "group" or attrs.get("complete") is not True:
+            return None
+        return PartInfo(name, int(attrs["n_samples"]), int(attrs["n_scenes"]))
+    except (ValueError, TypeError, KeyError, AttributeError):
+        return None
+
+
+def committed_part(loc: Location, name: str) -> PartInfo | None:
+    """Part ``name`` if it is committed (its group metadata exists and says
+    ``complete: true``), else None."""
+    try:
+        return _part_info(name, loc.read(part_meta_key(name)))
+    except (FileNotFoundError, NotADirectoryError):
+        return None
+
+
+def committed_parts(loc: Location) -> list[PartInfo]:
+    """Committed parts (a name not starting with '.' and a group ``zarr.json`` with
+    ``complete: true``), by name. One read per part, one batched ``cat`` on fsspec."""
+    names = [n for n in loc.listdir(PARTS_GROUP) if not n.startswith(".") and n != "zarr.json"]
+    infos: list[PartInfo | None] = []
+    if loc.local:
+        infos = [committed_part(loc, name) for name in names]
+    elif names:
+        blobs = loc.fs.cat([loc.path(part_meta_key(n)) for n in names], on_error="omit")
+        for path, blob in blobs.items():
+            name = str(path).rstrip("/").split("/")[-2]
+            if name in names and not isinstance(blob, BaseException):
+                infos.append(_part_info(name, blob))
+    return sorted((p for p in infos if p is not None), key=lambda p: p.name)

@@ -1,0 +1,463 @@
+"""Reading a store: :func:`open_store` returns a :class:`Store`, a random-access
+sequence of sample dicts over the committed parts, with the scenes' ground truth.
+
+Each part is read through its :class:`~rasterkit.store.parts.PartReader` (rasters by
+the direct shard decoder, or zarr). Loaders that move compressed rasters between
+processes and decode them elsewhere use :meth:`Store.compressed_rasters`.
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+from collections import OrderedDict
+from collections.abc import Iterable, Iterator
+from typing import Any
+
+import numpy as np
+
+from rasterkit.errors import StoreError
+from rasterkit.store.format import (
+    N_AGENT_SLOTS,
+    SCENE_CHUNK,
+    SCHEMA,
+    SMALL_SAMPLE_FIELDS,
+    PartInfo,
+    committed_parts,
+    part_meta_key,
+    read_root_attrs,
+)
+from rasterkit.store.location import Location
+from rasterkit.store.parts import OpenFiles, PartReader
+
+__all__ = ["CompressedRasters", "Store", "open_store"]
+
+# How store[i] returns each small field: integer scalars as int, the rest as numpy.
+_FIELD_KINDS: tuple[tuple[str, str], ...] = tuple(
+    (k, "int" if not SCHEMA[k].shape and np.dtype(SCHEMA[k].dtype).kind in "iu" else "np")
+    for k in SMALL_SAMPLE_FIELDS
+)
+
+
+class Store:
+    """A converted store, read-only: a random-access sequence of sample dicts.
+
+    ``store[i]`` (negative ``i`` counts from the end) returns ``raster`` (C, H, W)
+    uint8 and every other per-sample field of :data:`SCHEMA` (integer scalars as
+    ``int``, float scalars as ``numpy.float32``), plus ``scenario_id`` (str),
+    ``part`` (str), ``global_scene_index`` and ``index`` (int). Samples are ordered
+    by part name (= source shard), then as written (record, agent slot).
+
+    Open with :func:`open_store`. File handles are opened lazily; the object pickles
+    without them (DataLoader workers re-open on first read).
+    """
+
+    _FD_CACHE_SIZE = 64
+    _SCENE_CACHE_SIZE = 8
+
+    def __init__(self, path_or_url: str | os.PathLike[str], *, fast: bool = True):
+        self._loc = Location(path_or_url)
+        self._attrs = read_root_attrs(self._loc)
+        self._init(committed_parts(self._loc), fast)
+
+    def _init(self, parts: list[PartInfo], fast: bool) -> None:
+        self._parts = parts
+        self._fast = fast
+        self._part_index = {p.name: k for k, p in enumerate(parts)}
+        sizes = np.array([p.n_samples for p in parts], dtype=np.int64)
+        scene_sizes = np.array([p.n_scenes for p in parts], dtype=np.int64)
+        self._starts = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+        self._scene_starts = np.concatenate([[0], np.cumsum(scene_sizes)]).astype(np.int64)
+        self._len = int(self._starts[-1])
+        self._shape = self.raster_shape
+        self._reset_handles()
+
+    def _reset_handles(self) -> None:
+        """Fresh per-process state: no descriptor, zarr object or cache is inherited."""
+        self._pid = os.getpid()
+        self._fds = OpenFiles(self._loc, self._FD_CACHE_SIZE)
+        self._readers: dict[int, PartReader] = {}
+        self._scene_blocks: OrderedDict[tuple[int, int], dict[str, np.ndarray]] = OrderedDict()
+        self._sample_fields: dict[str, np.ndarray] | None = None
+
+    # -- pickling / lifetime
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {
+            "loc": self._loc,
+            "attrs": self._attrs,
+            "parts": [(p.name, p.n_samples, p.n_scenes) for p in self._parts],
+            "fast": self._fast,
+        }
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self._loc = state["loc"]
+        self._attrs = state["attrs"]
+        self._init([PartInfo(*p) for p in state["parts"]], state["fast"])
+
+    def close(self) -> None:
+        """Close open files (reading again re-opens them)."""
+        self._fds.close()
+
+    def __del__(self) -> None:
+        try:
+            if getattr(self, "_pid", None) == os.getpid():
+                self.close()
+        except Exception:
+            pass
+
+    def __enter__(self) -> Store:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    def _check_pid(self) -> None:
+        if self._pid != os.getpid():  # forked: never share descriptors or zarr state
+            self._reset_handles()
+
+    # -- description
+
+    @property
+    def url(self) -> str:
+        """The store's path or URL."""
+        return self._loc.url
+
+    @property
+    def is_local(self) -> bool:
+        """Whether the store is on a local file system (not an fsspec URL)."""
+        return bool(self._loc.local)
+
+    @property
+    def attrs(self) -> dict[str, Any]:
+        """The root attributes (a copy)."""
+        return copy.deepcopy(self._attrs)
+
+    @property
+    def channel_names(self) -> list[str]:
+        """Raster channel names, in channel order."""
+        return list(self._attrs["channel_names"])
+
+    @property
+    def raster_spec(self) -> dict[str, Any]:
+        """The raster spec dict the store was converted with."""
+        return copy.deepcopy(self._attrs["raster"])
+
+    @property
+    def raster_shape(self) -> tuple[int, int, int]:
+        """(C, H, W) of one raster."""
+        c, h, w = self._attrs["raster_shape"]
+        return int(c), int(h), int(w)
+
+    @property
+    def parts(self) -> list[str]:
+        """Names of the committed parts, in sample order."""
+        return [p.name for p in self._parts]
+
+    @property
+    def n_scenes(self) -> int:
+        """Number of scenes over all parts."""
+        return int(self._scene_starts[-1])
+
+    def __len__(self) -> int:
+        return self._len
+
+    def __repr__(self) -> str:
+        return f"<rasterkit Store {self.url!r}: {self._len} samples in {len(self._parts)} parts>"
+
+    def __iter__(self) -> Iterator[dict[str, Any]]:
+        for i in range(self._len):
+            yield self[i]
+
+    def part_attrs(self, part: str) -> dict[str, Any]:
+        """The attributes of committed part ``part``: ``attrs`` (what the writer passed),
+        ``n_samples``, ``n_scenes``, ``written``, ``complete``."""
+        if part not in self._part_index:
+            raise KeyError(f"no committed part {part!r}")
+        meta = self._loc.read_json(part_meta_key(part))
+        return dict(meta.get("attributes") or {})
+
+    def nbytes_on_disk(self) -> int:
+        """Bytes the store occupies on storage (all files under its root)."""
+        return self._loc.du("")
+
+    def n_files(self) -> int:
+        """Number of files (objects) under the store's root."""
+        return self._loc.count_files("")
+
+    # -- indexing helpers
+
+    def _norm(self, i: int) -> int:
+        i = int(i)
+        if i < 0:
+            i += self._len
+        if not 0 <= i < self._len:
+            raise IndexError(f"sample index out of range for a store of {self._len} samples")
+        return i
+
+    def locate(self, index: int) -> tuple[str, int]:
+        """(part name, index within the part) of sample ``index``."""
+        p, j = self._locate(self._norm(index))
+        return self._parts[p].name, j
+
+    def _locate(self, i: int) -> tuple[int, int]:
+        p = int(np.searchsorted(self._starts, i, side="right")) - 1
+        return p, i - int(self._starts[p])
+
+    def _part(self, p: int) -> PartReader:
+        """The reader of part number ``p`` (made on first use in this process)."""
+        self._check_pid()
+        reader = self._readers.get(p)
+        if reader is None:
+            reader = PartReader(self._loc, self._fds, self._parts[p], self._fast)
+            self._readers[p] = reader
+        return reader
+
+    # -- small fields
+
+    @property
+    def sample_fields(self) -> dict[str, np.ndarray]:
+        """Every per-sample field except the raster as full arrays over the store
+        (cached; about 1 KB per sample), plus ``scenario_id``, ``part_index`` (into
+        :attr:`parts`) and ``global_scene_index``. For metadata-only passes."""
+        self._check_pid()
+        if self._sample_fields is None:
+            per_part = [self._part(p).fields() for p in range(len(self._parts))]
+            out: dict[str, np.ndarray] = {}
+            for k in SMALL_SAMPLE_FIELDS:
+                spec = SCHEMA[k]
+                shape = spec.item_shape(self._dims())
+                arrays = [f[k] for f in per_part]
+                out[k] = np.concatenate(arrays) if arrays else np.zeros((0, *shape), spec.dtype)
+            sizes = np.diff(self._starts)
+            out["part_index"] = np.repeat(np.arange(len(self._parts), dtype=np.int32), sizes)
+            offsets = np.repeat(self._scene_starts[:-1], sizes)
+            out["global_scene_index"] = offsets + out["scene_index"].astype(np.int64)
+            ids = [self._part(p).scenes()["scenario_id"] for p in range(len(self._parts))]
+            all_ids = np.concatenate(ids) if ids else np.zeros((0,), dtype="U1")
+            out["scenario_id"] = all_ids[out["global_scene_index"]]
+            # Part caches become views into the global arrays (no double memory).
+            for p in range(len(self._parts)):
+                a, b = int(self._starts[p]), int(self._starts[p + 1])
+                self._part(p).share_fields({k: out[k][a:b] for k in SMALL_SAMPLE_FIELDS})
+            self._sample_fields = out
+        return self._sample_fields
+
+    def _dims(self) -> dict[str, int]:
+        c, h, w = self.raster_shape
+        return {"C": c, "H": h, "W": w, "A": int(self._attrs.get("n_agent_slots", N_AGENT_SLOTS))}
+
+    # -- rasters
+
+    def get_raster(self, index: int, out: np.ndarray | None = None) -> np.ndarray:
+        """The raster (C, H, W) uint8 of sample ``index``, decoded into ``out`` if given."""
+        p, j = self._locate(self._norm(index))
+        if out is None:
+            out = np.empty(self.raster_shape, dtype=np.uint8)
+        self._part(p).rasters.read([j], out[None])
+        return out
+
+    def compressed_rasters(self) -> CompressedRasters | None:
+        """The rasters as stored, one compressed chunk per sample, for loaders that
+        read them in one place and decode them in another (:class:`CompressedRasters`).
+
+        None where the direct shard decoder does not read every part (``fast=False``,
+        a codec chain or chunking it does not handle, parts whose chunks decode
+        differently) or the store has no parts: read with :meth:`get_raster` then.
+        """
+        formats = set()
+        for p in range(len(self._parts)):
+            shards = self._part(p).rasters.shards
+            formats.add(None if shards is None else shards.chunk_format)
+        if len(formats) != 1 or None in formats:
+            return None
+        return CompressedRasters(self)
+
+    # -- samples
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        if isinstance(index, slice):
+            raise TypeError("use get_batch(range(...)) for several samples")
+        i = self._norm(index)
+        p, j = self._locate(i)
+        part = self._part(p)
+        raster = np.empty(self._shape, dtype=np.uint8)
+        part.rasters.read([j], raster[None])
+        fields = part.fields()
+        out: dict[str, Any] = {"raster": raster}
+        for k, kind in _FIELD_KINDS:
+            v = fields[k][j]
+            out[k] = v.item() if kind == "int" else v.copy()
+        scene_index = int(out["scene_index"])
+        out["scenario_id"] = str(part.scenes()["scenario_id"][scene_index])
+        out["part"] = self._parts[p].name
+        out["global_scene_index"] = int(self._scene_starts[p]) + scene_index
+        out["index"] = i
+        return out
+
+    def get_batch(self, indices: Iterable[int]) -> dict[str, np.ndarray]:
+        """Several samples stacked: ``raster`` (B, C, H, W) and every field of
+        ``store[i]`` as an array with a leading batch axis (strings as str arrays)."""
+        self._check_pid()
+        idx = np.array([self._norm(i) for i in indices], dtype=np.int64)
+        b = idx.shape[0]
+        raster = np.empty((b, *self.raster_shape), dtype=np.uint8)
+        part_of = np.searchsorted(self._starts, idx, side="right") - 1
+        per_field: dict[str, list[np.ndarray]] = {k: [] for k in SMALL_SAMPLE_FIELDS}
+        order = []
+        scenario = np.empty(b, dtype=object)
+        for p in np.unique(part_of).tolist():
+            where = np.nonzero(part_of == p)[0]
+            local = (idx[where] - self._starts[p]).astype(np.int64)
+            part = self._part(p)
+            block = np.empty((len(where), *self.raster_shape), dtype=np.uint8)
+            part.rasters.read(local.tolist(), block)
+            raster[where] = block
+            fields = part.fields()
+            for k in SMALL_SAMPLE_FIELDS:
+                per_field[k].append(fields[k][local])
+            scenario[where] = part.scenes()["scenario_id"][fields["scene_index"][local]]
+            order.append(where)
+        inverse = np.empty(b, dtype=np.int64)
+        if order:
+            inverse[np.concatenate(order)] = np.arange(b)
+        out: dict[str, Any] = {"raster": raster}
+        dims = self._dims()
+        for k in SMALL_SAMPLE_FIELDS:
+            spec = SCHEMA[k]
+            if per_field[k]:
+                out[k] = np.concatenate(per_field[k])[inverse]
+            else:
+                out[k] = np.zeros((0, *spec.item_shape(dims)), dtype=spec.dtype)
+        out["scenario_id"] = scenario.astype(str) if b else np.zeros((0,), dtype="U1")
+        names = np.array([p.name for p in self._parts] or [""], dtype=str)
+        out["part"] = names[part_of] if b else np.zeros((0,), dtype="U1")
+        out["global_scene_index"] = (
+            self._scene_starts[part_of] + out["scene_index"].astype(np.int64)
+            if b
+            else np.zeros((0,), np.int64)
+        )
+        out["index"] = idx
+        return out
+
+    # -- scenes
+
+    def get_scene(self, key: int | tuple[str, int]) -> dict[str, Any]:
+        """One scene's ground truth: ``scenario_id``, ``gt_trajectory`` (A, 91, 7),
+        ``gt_valid`` (A, 91), ``gt_object_id`` (A,), ``gt_object_type`` (A,), plus
+        ``part`` and ``scene_index``. ``key`` is a global scene index (negative
+        counts from the end) or ``(part name, scene index in the part)``."""
+        self._check_pid()
+        p, s = self._locate_scene(key)
+        small = self._part(p).scenes()
+        block = self._scene_block(p, s // SCENE_CHUNK)
+        k = s % SCENE_CHUNK
+        return {
+            "scenario_id": str(small["scenario_id"][s]),
+            "gt_trajectory": block["gt_trajectory"][k].copy(),
+            "gt_valid": block["gt_valid"][k].copy(),
+            "gt_object_id": small["gt_object_id"][s].copy(),
+            "gt_object_type": small["gt_object_type"][s].copy(),
+            "part": self._parts[p].name,
+            "scene_index": s,
+        }
+
+    def _locate_scene(self, key: int | tuple[str, int]) -> tuple[int, int]:
+        """(part number, scene index within the part) of a :meth:`get_scene` key."""
+        if isinstance(key, tuple):
+            name, s = key
+            if name not in self._part_index:
+                raise KeyError(f"no committed part {name!r}")
+            p = self._part_index[name]
+            s = int(s)
+            n = self._parts[p].n_scenes
+            if s < 0:
+                s += n
+            if not 0 <= s < n:
+                raise IndexError(f"scene {key[1]} out of range for part {name!r} ({n} scenes)")
+            return p, s
+        g = int(key)
+        total = self.n_scenes
+        if g < 0:
+            g += total
+        if not 0 <= g < total:
+            raise IndexError(f"scene index out of range for a store of {total} scenes")
+        p = int(np.searchsorted(self._scene_starts, g, side="right")) - 1
+        return p, g - int(self._scene_starts[p])
+
+    def get_sample_scene(self, index: int) -> dict[str, Any]:
+        """The ground-truth scene of sample ``index`` (see :meth:`get_scene`), with the
+        sample's ``agent_slot`` and ``object_id`` added."""
+        self._check_pid()
+        p, j = self._locate(self._norm(index))
+        fields = self._part(p).fields()
+        scene = self.get_scene((self._parts[p].name, int(fields["scene_index"][j])))
+        scene["agent_slot"] = int(fields["agent_slot"][j])
+        scene["object_id"] = int(fields["object_id"][j])
+        return scene
+
+    def _scene_block(self, p: int, b: int) -> dict[str, np.ndarray]:
+        key = (p, b)
+        block = self._scene_blocks.get(key)
+        if block is not None:
+            self._scene_blocks.move_to_end(key)
+            return block
+        a, e = b * SCENE_CHUNK, min((b + 1) * SCENE_CHUNK, self._parts[p].n_scenes)
+        block = self._part(p).scene_block(a, e)
+        self._scene_blocks[key] = block
+        while len(self._scene_blocks) > self._SCENE_CACHE_SIZE:
+            self._scene_blocks.popitem(last=False)
+        return block
+
+
+class CompressedRasters:
+    """A store's rasters as stored: one compressed chunk (a few KB) per sample.
+
+    For loaders that read rasters in one place and decode them in another, e.g. read
+    in DataLoader worker processes and decode in the main process with a thread pool,
+    so that only compressed bytes cross the process boundary. :meth:`read` returns
+    sample ``index``'s chunk (one positional read on local storage), :meth:`decode`
+    turns a chunk into the (C, H, W) uint8 raster; ``decode(read(i), out)`` fills
+    ``out`` exactly as ``store.get_raster(i, out)`` does.
+
+    Made by :meth:`Store.compressed_rasters`. Pickles as its store does (without open
+    files), so it can be sent to worker processes; :meth:`decode` holds no lock and
+    may run in several threads at once.
+    """
+
+    def __init__(self, store: Store):
+        self._store = store
+
+    @property
+    def raster_shape(self) -> tuple[int, int, int]:
+        """(C, H, W) of a decoded raster."""
+        return self._store.raster_shape
+
+    def __len__(self) -> int:
+        return len(self._store)
+
+    def read(self, index: int) -> bytes | None:
+        """The compressed chunk of sample ``index`` (negative counts from the end);
+        None where the chunk is empty (it decodes to the array's fill value)."""
+        store = self._store
+        p, j = store._locate(store._norm(index))
+        return store._part(p).rasters.read_chunk(j)
+
+    def decode(self, blob: bytes | None, out: np.ndarray) -> None:
+        """Decode a chunk from :meth:`read` into ``out``, a (C, H, W) uint8 array."""
+        shards = self._store._part(0).rasters.shards
+        if shards is None:  # the parts' layout changed under the store
+            raise StoreError(f"{self._store.url}: rasters no longer readable as chunks")
+        if blob is None:
+            out[...] = shards.fill_value
+        else:
+            shards.decode_into(blob, out)
+
+
+def open_store(path_or_url: str | os.PathLike[str], *, fast: bool = True) -> Store:
+    """Open a converted store for reading (local path, ``file://`` or any fsspec URL).
+
+    Only committed parts are visible. ``fast=False`` reads rasters through zarr
+    indexing instead of the direct shard decoder (for comparison).
+    """
+    return Store(path_or_url, fast=fast)

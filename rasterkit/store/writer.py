@@ -1,0 +1,671 @@
+"""Writing a store: the coordinator's :class:`StoreWriter` and the workers' parts.
+
+:func:`create_store` (the coordinator) makes the root group, or resumes a store
+(checking that the new conversion matches it, removing stale parts and recording
+committed parts the root attributes missed), and returns a :class:`StoreWriter`.
+Workers call :func:`write_part` (or :class:`PartWriter` to stream a large part shard
+by shard) with the store's URL; the coordinator then calls
+:meth:`StoreWriter.record_part` and finally :meth:`StoreWriter.finalize`.
+
+A part is committed by its group's ``zarr.json`` (attribute ``complete: true``):
+on local file systems the part is written in a ``.tmp-...`` directory that is
+renamed into place; where the location cannot rename (object stores), every other
+file of the part is written first and the group's ``zarr.json`` last.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import datetime as _dt
+import json
+import os
+import uuid
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import google_crc32c
+import numpy as np
+import zarr
+
+from rasterkit.errors import StoreError
+from rasterkit.store.format import (
+    DEFAULT_RASTER_CODEC,
+    DEFAULT_SHARD_SAMPLES,
+    FORMAT_NAME,
+    FORMAT_VERSION,
+    MAX_U64,
+    N_AGENT_SLOTS,
+    PART_NAME_RE,
+    PARTS_GROUP,
+    SCENE_CHUNK,
+    SCENE_FIELDS,
+    SCHEMA,
+    SHARDED_SCENE_FIELDS,
+    SMALL_ARRAY_CODEC,
+    SMALL_SAMPLE_FIELDS,
+    TMP_PREFIX,
+    chunk_encoder,
+    committed_part,
+    committed_parts,
+    part_meta_key,
+    read_root_attrs,
+    resolve_codec,
+    validate_fields,
+    zarr_compressors,
+)
+from rasterkit.store.location import Location
+
+__all__ = ["PartWriter", "StoreWriter", "create_store", "write_part"]
+
+
+def _rasterkit_version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("rasterkit")
+    except Exception:
+        return "0.1.0+source"
+
+
+def _now() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+
+
+def _jsonable(value: Any, what: str) -> Any:
+    try:
+        return json.loads(json.dumps(value))
+    except (TypeError, ValueError) as exc:
+        raise StoreError(f"{what} must be JSON-serialisable: {exc}") from exc
+
+
+def _write_root_attrs(loc: Location, attrs: Mapping[str, Any]) -> None:
+    """Replace the root group's attributes (only the coordinator calls this)."""
+    root = zarr.open_group(loc.zarr_store(), mode="r+", path="")
+    root.attrs.put(_jsonable(attrs, "root attributes"))
+
+
+def _stale_parts(loc: Location) -> list[str]:
+    """Keys under parts/ that are not committed parts: tmp parts and uncommitted parts."""
+    committed = {p.name for p in committed_parts(loc)}
+    return [
+        f"{PARTS_GROUP}/{n}"
+        for n in loc.listdir(PARTS_GROUP)
+        if n != "zarr.json" and n not in committed and not n.endswith(".partial")
+    ]
+
+
+# --------------------------------------------------------------------- coordinator
+
+
+class StoreWriter:
+    """The coordinator's handle on a store being written (see :func:`create_store`).
+
+    It owns the root attributes; workers write parts with :func:`write_part` and the
+    coordinator records them here. Holds no open files.
+    """
+
+    def __init__(self, loc: Location, attrs: dict[str, Any]):
+        self._loc = loc
+        self._attrs = attrs
+
+    @property
+    def url(self) -> str:
+        """The store's path or URL, to hand to worker processes."""
+        return self._loc.url
+
+    @property
+    def attrs(self) -> dict[str, Any]:
+        """A copy of the root attributes as last written."""
+        return copy.deepcopy(self._attrs)
+
+    def completed_parts(self) -> set[str]:
+        """Names of the parts committed on storage (the ones resume must not redo)."""
+        return {p.name for p in committed_parts(self._loc)}
+
+    def write_part(
+        self,
+        part_name: str,
+        samples: Mapping[str, Any],
+        scenes: Mapping[str, Any],
+        attrs: Mapping[str, Any] | None = None,
+    ) -> dict[str, Any]:
+        """Write and commit one part in this process (same as :func:`write_part`)."""
+        return write_part(self.url, part_name, samples, scenes, attrs)
+
+    def record_part(self, part_name: str, source_info: Mapping[str, Any] | None = None) -> None:
+        """Add a committed part and its source's provenance to the root attributes.
+
+        ``source_info`` (JSON-able: path, size bytes, records, samples, skipped...)
+        is stored in ``sources`` with ``part`` set to ``part_name``; recording a part
+        again replaces its entries. Raises :class:`StoreError` if the part is not
+        committed.
+        """
+        info = committed_part(self._loc, part_name)
+        if info is None:
+            raise StoreError(f"{self.url}: part {part_name!r} is not committed")
+        entry = {"name": part_name, "samples": info.n_samples, "scenes": info.n_scenes}
+        parts = [p for p in self._attrs.get("parts", []) if p["name"] != part_name]
+        parts.append(entry)
+        self._attrs["parts"] = sorted(parts, key=lambda p: p["name"])
+        if source_info is not None:
+            source = _jsonable(dict(source_info), "source_info")
+            source["part"] = part_name
+            sources = [s for s in self._attrs.get("sources", []) if s.get("part") != part_name]
+            sources.append(source)
+            self._attrs["sources"] = sorted(sources, key=lambda s: s["part"])
+        self._attrs["modified"] = _now()
+        _write_root_attrs(self._loc, self._attrs)
+
+    def finalize(self) -> dict[str, Any]:
+        """Mark the conversion finished: totals and a ``finalized`` time in the root
+        attributes. Returns the totals. Resuming a finalized store is allowed.
+
+        Stale temporary and uncommitted parts (left by a worker that died mid-part
+        and whose task was rerun elsewhere) are removed first; call this only once
+        no part writer of the store is still running."""
+        for key in _stale_parts(self._loc):
+            self._loc.remove(key)
+        parts = self._attrs.get("parts", [])
+        totals = {
+            "parts": len(parts),
+            "samples": sum(p["samples"] for p in parts),
+            "scenes": sum(p["scenes"] for p in parts),
+        }
+        self._attrs["totals"] = totals
+        self._attrs["finalized"] = _now()
+        _write_root_attrs(self._loc, self._attrs)
+        return dict(totals)
+
+
+def create_store(
+    path_or_url: str | os.PathLike[str],
+    *,
+    raster_spec: Mapping[str, Any],
+    channel_names: Sequence[str],
+    options: Mapping[str, Any] | None = None,
+    overwrite: bool = False,
+    resume: bool = False,
+    raster_codec: str | Mapping[str, Any] = DEFAULT_RASTER_CODEC,
+    shard_samples: int = DEFAULT_SHARD_SAMPLES,
+    raster_shape: Sequence[int] | None = None,
+) -> StoreWriter:
+    """Create (or resume) a store and return the coordinator's :class:`StoreWriter`.
+
+    An existing store is left alone unless ``overwrite`` (delete and recreate; only
+    a rasterkit store or an empty directory is deleted) or ``resume`` (keep its
+    committed parts, remove stale temporary and uncommitted parts, record committed
+    parts the root attributes missed). Resuming checks that the stored raster spec,
+    channel names, raster codec and shard size equal the new ones and raises
+    :class:`StoreError` otherwise. ``raster_shape`` (C, H, W) defaults to the number
+    of channel names and the spec's ``geometry.image_size`` (width, height).
+    """
+    if overwrite and resume:
+        raise StoreError("pass overwrite=True or resume=True, not both")
+    loc = Location(path_or_url)
+    spec = _jsonable(dict(raster_spec), "raster_spec")
+    names = [str(c) for c in channel_names]
+    spec_names = spec.get("channel_names")
+    if spec_names is not None and list(spec_names) != names:
+        raise StoreError(
+            f"channel_names ({len(names)}) differ from the raster spec's channel_names "
+            f"({len(spec_names)})"
+        )
+    shape = _raster_dims(spec, names, raster_shape)
+    codec = resolve_codec(raster_codec)
+    if shard_samples < 1:
+        raise StoreError(f"shard_samples must be >= 1, got {shard_samples}")
+    exists = loc.exists("zarr.json")
+    if exists and resume:
+        return _resume(loc, spec, names, shape, codec, int(shard_samples))
+    if exists and not overwrite:
+        raise StoreError(
+            f"{loc.url} already exists; pass overwrite=True to replace it or resume=True "
+            "to continue it"
+        )
+    if overwrite:
+        _remove_existing(loc)
+    elif loc.local and os.path.isdir(loc.root) and os.listdir(loc.root):
+        raise StoreError(f"{loc.url} is a non-empty directory that is not a rasterkit store")
+
+    attrs = {
+        "format": FORMAT_NAME,
+        "format_version": FORMAT_VERSION,
+        "rasterkit_version": _rasterkit_version(),
+        "zarr_version": zarr.__version__,
+        "created": _now(),
+        "raster": spec,
+        "channel_names": names,
+        "raster_shape": shape,
+        "raster_codec": codec,
+        "shard_samples": int(shard_samples),
+        "n_agent_slots": N_AGENT_SLOTS,
+        "schema": {k: f.to_dict() for k, f in SCHEMA.items()},
+        "parts": [],
+        "sources": [],
+        "options": _jsonable(dict(options or {}), "options"),
+    }
+    root = zarr.open_group(loc.zarr_store(), mode="w", attributes=attrs)
+    root.create_group(PARTS_GROUP)
+    return StoreWriter(loc, attrs)
+
+
+def _raster_dims(
+    raster_spec: Mapping[str, Any],
+    channel_names: Sequence[str],
+    raster_shape: Sequence[int] | None,
+) -> list[int]:
+    """[C, H, W]: C from the channel names, H x W from ``raster_shape`` or the spec's
+    ``geometry.image_size`` (width, height); both, if given, must agree."""
+    c = len(channel_names)
+    geometry = raster_spec.get("geometry")
+    size = geometry.get("image_size") if isinstance(geometry, Mapping) else None
+    if size is None:
+        size = raster_spec.get("image_size")
+    from_spec = None
+    if size is not None:
+        if isinstance(size, (int, np.integer)):
+            from_spec = [c, int(size), int(size)]
+        else:
+            width, height = (int(v) for v in size)
+            from_spec = [c, height, width]
+    if raster_shape is not None:
+        shape = [int(v) for v in raster_shape]
+        if len(shape) != 3 or shape[0] != c:
+            raise StoreError(
+                f"raster_shape {tuple(shape)} must be (C, H, W) with C = {c} channel names"
+            )
+        if from_spec is not None and from_spec != shape:
+            raise StoreError(
+                f"raster_shape {tuple(shape)} disagrees with the spec's image_size "
+                f"(width, height) {tuple(size)} -> (C, H, W) {tuple(from_spec)}"
+            )
+        return shape
+    if from_spec is None:
+        raise StoreError(
+            "cannot tell the raster size: the raster spec has no geometry.image_size "
+            "(width, height); pass raster_shape=(C, H, W)"
+        )
+    return from_spec
+
+
+def _remove_existing(loc: Location) -> None:
+    if loc.exists("zarr.json"):
+        try:
+            read_root_attrs(loc)
+        except StoreError as exc:
+            if "format version" not in str(exc):
+                raise StoreError(
+                    f"refusing to overwrite {loc.url}: it is not a rasterkit store ({exc})"
+                ) from None
+        loc.remove("")
+    elif loc.local and os.path.isdir(loc.root) and os.listdir(loc.root):
+        raise StoreError(f"refusing to overwrite {loc.url}: non-empty and not a rasterkit store")
+
+
+# -------------------------------------------------------------------------- resume
+
+
+def _resume(
+    loc: Location,
+    spec: dict[str, Any],
+    names: list[str],
+    shape: list[int],
+    codec: dict[str, Any],
+    shard_samples: int,
+) -> StoreWriter:
+    """Continue the existing store at ``loc``: check it matches, drop stale parts,
+    record committed parts the root attributes missed."""
+    attrs = read_root_attrs(loc)
+    _check_resume(loc, attrs, spec, names, shape, codec, shard_samples)
+    for key in _stale_parts(loc):
+        loc.remove(key)
+    _reconcile_parts(loc, attrs)
+    attrs["modified"] = _now()
+    attrs.pop("finalized", None)
+    _write_root_attrs(loc, attrs)
+    return StoreWriter(loc, attrs)
+
+
+def _check_resume(
+    loc: Location,
+    attrs: Mapping[str, Any],
+    spec: Mapping[str, Any],
+    names: list[str],
+    shape: list[int],
+    codec: Mapping[str, Any],
+    shard_samples: int,
+) -> None:
+    stored = attrs.get("raster")
+    if stored != spec:
+        keys = sorted(set(stored or {}) | set(spec))
+        diff = [k for k in keys if (stored or {}).get(k) != spec.get(k)]
+        raise StoreError(
+            f"cannot resume {loc.url}: its raster spec differs from the new one "
+            f"(keys {', '.join(diff)}; stored preset {(stored or {}).get('preset')!r}, "
+            f"new {spec.get('preset')!r}); use overwrite=True or another output"
+        )
+    checks = [
+        ("channel names", attrs.get("channel_names"), names),
+        ("raster shape", attrs.get("raster_shape"), shape),
+        ("raster codec", attrs.get("raster_codec"), dict(codec)),
+        ("shard size", attrs.get("shard_samples"), shard_samples),
+    ]
+    for what, old, new in checks:
+        if old != new:
+            raise StoreError(f"cannot resume {loc.url}: {what} {old!r} stored, {new!r} given")
+
+
+def _reconcile_parts(loc: Location, attrs: dict[str, Any]) -> None:
+    """Make the root ``parts`` list equal the committed parts on storage."""
+    committed = committed_parts(loc)
+    names = {p.name for p in committed}
+    known = {p["name"] for p in attrs.get("parts", [])}
+    attrs["parts"] = [
+        {"name": p.name, "samples": p.n_samples, "scenes": p.n_scenes} for p in committed
+    ]
+    attrs["sources"] = [s for s in attrs.get("sources", []) if s.get("part") in names]
+    have_source = {s.get("part") for s in attrs["sources"]}
+    for p in committed:
+        if p.name in known and p.name in have_source:
+            continue
+        try:
+            meta = loc.read_json(part_meta_key(p.name))
+        except (FileNotFoundError, ValueError):
+            continue
+        part_attrs = (meta.get("attributes") or {}).get("attrs") or {}
+        source = part_attrs.get("source_info", part_attrs.get("source"))
+        if isinstance(source, str):
+            source = {"path": source}
+        if isinstance(source, Mapping) and p.name not in have_source:
+            attrs["sources"].append({**source, "part": p.name})
+    attrs["sources"].sort(key=lambda s: s["part"])
+
+
+# -------------------------------------------------------------------------- parts
+
+
+class PartWriter:
+    """Writes one part, shard by shard, and commits it atomically.
+
+    For a part too large to hold in memory at once: :meth:`append` batches of
+    samples (and the scenes they refer to) in order; full raster shards are written
+    as soon as they fill (whole-shard writes only), the small per-sample and
+    per-scene arrays are kept in memory and written at :meth:`commit`. Nothing is
+    visible to readers before :meth:`commit` returns; :meth:`abort` (or leaving a
+    ``with`` block by an exception) removes what was written. ``scene_index`` values
+    are indices into all scenes appended to this part so far.
+    """
+
+    def __init__(
+        self,
+        url: str | os.PathLike[str],
+        part_name: str,
+        attrs: Mapping[str, Any] | None = None,
+        *,
+        overwrite: bool = False,
+    ):
+        if not isinstance(part_name, str) or not PART_NAME_RE.match(part_name):
+            raise StoreError(
+                f"bad part name {part_name!r}: use letters, digits, '_', '-', '.' "
+                "(not starting with '.')"
+            )
+        self._loc = Location(url)
+        root = read_root_attrs(self._loc)
+        self.name = part_name
+        self._overwrite = overwrite
+        self._attrs = _jsonable(dict(attrs or {}), "part attrs")
+        c, h, w = (int(v) for v in root["raster_shape"])
+        self._dims = {"C": c, "H": h, "W": w, "A": int(root.get("n_agent_slots", N_AGENT_SLOTS))}
+        self._codec = root["raster_codec"]
+        self._shard = int(root["shard_samples"])
+        self._final_key = f"{PARTS_GROUP}/{part_name}"
+        if self._loc.can_rename:
+            self._key = f"{PARTS_GROUP}/{TMP_PREFIX}{part_name}-{uuid.uuid4().hex[:8]}"
+        else:
+            self._key = self._final_key
+        self._group: Any = None
+        self._encoder = chunk_encoder(self._codec)
+        self._chunks: list[bytes] = []
+        self._n_shards = 0
+        self._small: dict[str, list[np.ndarray]] = {k: [] for k in SMALL_SAMPLE_FIELDS}
+        self._scenes: dict[str, list[np.ndarray]] = {k: [] for k in SCENE_FIELDS}
+        self.n_samples = 0
+        self.n_scenes = 0
+        self._done = False
+
+    def __enter__(self) -> PartWriter:
+        return self
+
+    def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> None:
+        if exc_type is not None:
+            self.abort()
+        elif not self._done:
+            self.commit()
+
+    def _ensure_group(self) -> None:
+        if self._group is not None:
+            return
+        loc = self._loc
+        if committed_part(loc, self.name) is not None and not self._overwrite:
+            raise StoreError(f"{loc.url}: part {self.name!r} is already committed")
+        if not loc.can_rename:
+            # In place: hide the old part first (its commit marker), then clear it.
+            loc.remove(part_meta_key(self.name))
+            loc.remove(self._final_key)
+        self._group = zarr.create_group(
+            store=loc.zarr_store(),
+            path=self._key,
+            attributes={"complete": False, "part": self.name},
+            overwrite=True,
+        )
+
+    def append(self, samples: Mapping[str, Any], scenes: Mapping[str, Any] | None = None) -> None:
+        """Add a batch of samples (all sample fields) and optionally new scenes.
+
+        Both are validated against :data:`SCHEMA` before anything is written.
+        """
+        if self._done:
+            raise StoreError(f"part {self.name!r} is already committed or aborted")
+        arrays, n = validate_fields(samples, "sample", self._dims)
+        scene_arrays, s = (
+            validate_fields(scenes, "scene", self._dims) if scenes is not None else ({}, 0)
+        )
+        _check_scene_index(arrays["scene_index"], self.n_scenes + s, f" in part {self.name!r}")
+        for k in SMALL_SAMPLE_FIELDS:
+            self._small[k].append(np.array(arrays[k], copy=True))
+        for k, v in scene_arrays.items():
+            self._scenes[k].append(np.array(v, copy=True))
+        self.n_samples += n
+        self.n_scenes += s
+        self._push_raster(arrays["raster"])
+
+    def _push_raster(self, raster: np.ndarray) -> None:
+        """Encode each sample into its inner chunk now; write each shard once it fills.
+
+        Only compressed chunks are held (about 14 KB a sample, not 1.25 MB), and each
+        shard file is written exactly once, whole. The bytes are those zarr's sharding
+        codec writes for the same array (``tests/rasterkit/test_store.py`` checks it).
+        """
+        self._ensure_group()
+        encode = self._encoder
+        for sample in raster:
+            self._chunks.append(encode(np.ascontiguousarray(sample)))
+            if len(self._chunks) == self._shard:
+                self._flush_shard()
+
+    def _flush_shard(self) -> None:
+        if not self._chunks:
+            return
+        index = np.full((self._shard, 2), MAX_U64, dtype="<u8")
+        sizes = np.fromiter((len(c) for c in self._chunks), dtype=np.uint64)
+        index[: len(sizes), 0] = np.concatenate(([0], np.cumsum(sizes)[:-1]))
+        index[: len(sizes), 1] = sizes
+        blob = index.tobytes()
+        crc = google_crc32c.value(blob).to_bytes(4, "little")
+        key = f"{self._key}/raster/c/{self._n_shards}/0/0/0"
+        self._loc.write(key, b"".join([*self._chunks, blob, crc]))
+        self._n_shards += 1
+        self._chunks = []
+
+    def commit(self, attrs: Mapping[str, Any] | None = None) -> dict[str, Any]:
+        """Write the rest, then make the part visible. Returns a summary dict
+        (part, samples, scenes, shards, bytes, files).
+
+        ``attrs`` are merged into the part's attributes first: the place for what is
+        known only at the end, e.g. ``{"source_info": {...}}`` (the provenance that
+        :meth:`StoreWriter.record_part` would store), which resume uses for parts that
+        were committed but never recorded.
+        """
+        if self._done:
+            raise StoreError(f"part {self.name!r} is already committed or aborted")
+        if attrs:
+            self._attrs.update(_jsonable(dict(attrs), "part attrs"))
+        try:
+            self._ensure_group()
+            self._flush_shard()
+            files = self._metadata_and_small_arrays()
+            group_meta = files.pop("zarr.json")  # says complete: the commit marker
+            self._loc.write_many({f"{self._key}/{k}": v for k, v in files.items()})
+            self._loc.write(f"{self._key}/zarr.json", group_meta)
+            if self._key != self._final_key:
+                self._rename_into_place()
+        except BaseException:
+            self.abort()
+            raise
+        self._done = True
+        return {
+            "part": self.name,
+            "samples": self.n_samples,
+            "scenes": self.n_scenes,
+            "shards": -(-self.n_samples // self._shard),
+            "bytes": self._loc.du(self._final_key),
+            "files": self._loc.count_files(self._final_key),
+        }
+
+    def _metadata_and_small_arrays(self) -> dict[str, bytes]:
+        """Every file of the part but the raster shards, by key (``zarr.json`` is the
+        part group's, with ``complete: true``).
+
+        zarr builds them in memory (the part group with its final attributes, the
+        raster array's metadata, every small array); they are then written in one
+        batch, which costs a fraction of zarr's one round trip per file.
+        """
+        files: dict[str, Any] = {}
+        group = zarr.create_group(
+            store=zarr.storage.MemoryStore(files),
+            attributes={
+                "complete": True,
+                "part": self.name,
+                "n_samples": self.n_samples,
+                "n_scenes": self.n_scenes,
+                "written": _now(),
+                "rasterkit_version": _rasterkit_version(),
+                "attrs": self._attrs,
+            },
+        )
+        c, h, w = self._dims["C"], self._dims["H"], self._dims["W"]
+        group.create_array(  # metadata only: the shards are written already
+            "raster",
+            shape=(self.n_samples, c, h, w),
+            dtype="uint8",
+            chunks=(1, c, h, w),
+            shards=(self._shard, c, h, w),
+            compressors=zarr_compressors(self._codec),
+            fill_value=0,
+            config={"write_empty_chunks": True},
+            dimension_names=("sample", "channel", "y", "x"),
+        )
+        small_codec = zarr_compressors(SMALL_ARRAY_CODEC)
+        for k in (*SMALL_SAMPLE_FIELDS, *SCENE_FIELDS):
+            spec = SCHEMA[k]
+            parts = self._small[k] if k in self._small else self._scenes[k]
+            data = _concat(parts, spec.item_shape(self._dims), spec.dtype)
+            if k in SHARDED_SCENE_FIELDS:
+                n_shard = max(SCENE_CHUNK, -(-data.shape[0] // SCENE_CHUNK) * SCENE_CHUNK)
+                chunking = {
+                    "chunks": (SCENE_CHUNK, *data.shape[1:]),
+                    "shards": (n_shard, *data.shape[1:]),
+                }
+            else:
+                chunking = {"chunks": (max(1, data.shape[0]), *data.shape[1:])}
+            arr = group.create_array(
+                k,
+                shape=data.shape,
+                dtype=str if spec.dtype == "str" else data.dtype,
+                compressors=small_codec,
+                config={"write_empty_chunks": True},
+                **chunking,
+            )
+            if data.shape[0]:
+                arr[:] = data
+        return {k: v.to_bytes() for k, v in files.items()}
+
+    def _rename_into_place(self) -> None:
+        loc = self._loc
+        try:
+            loc.rename(self._key, self._final_key)
+            return
+        except OSError:
+            if not loc.exists(self._final_key):
+                raise
+        # The destination exists (committed earlier, or a leftover directory).
+        if committed_part(loc, self.name) is not None and not self._overwrite:
+            raise StoreError(f"{loc.url}: part {self.name!r} is already committed")
+        old = f"{PARTS_GROUP}/{TMP_PREFIX}old-{self.name}-{uuid.uuid4().hex[:8]}"
+        loc.rename(self._final_key, old)
+        loc.rename(self._key, self._final_key)
+        loc.remove(old)
+
+    def abort(self) -> None:
+        """Remove whatever this writer wrote; the part stays invisible."""
+        self._done = True
+        self._chunks = []
+        if self._group is not None:
+            with contextlib.suppress(OSError):
+                self._loc.remove(self._key)
+
+
+def _concat(chunks: list[np.ndarray], item_shape: tuple[int, ...], dtype: str) -> np.ndarray:
+    if chunks:
+        return np.concatenate(chunks) if len(chunks) > 1 else chunks[0]
+    return np.zeros((0, *item_shape), dtype="U1" if dtype == "str" else dtype)
+
+
+def _check_scene_index(scene_index: np.ndarray, n_scenes: int, where: str = "") -> None:
+    """Raise :class:`StoreError` unless every value indexes one of ``n_scenes`` scenes."""
+    if len(scene_index) and (int(scene_index.min()) < 0 or int(scene_index.max()) >= n_scenes):
+        raise StoreError(
+            f"scene_index out of range: values {int(scene_index.min())}.."
+            f"{int(scene_index.max())} with {n_scenes} scenes{where}"
+        )
+
+
+def write_part(
+    url: str | os.PathLike[str],
+    part_name: str,
+    samples: Mapping[str, Any],
+    scenes: Mapping[str, Any],
+    attrs: Mapping[str, Any] | None = None,
+    *,
+    overwrite: bool = False,
+) -> dict[str, Any]:
+    """Write and commit one part of the store at ``url`` (for a worker process).
+
+    ``samples`` and ``scenes`` map every field of :data:`SCHEMA` at that level to an
+    array of exactly the declared dtype and shape; they are validated before
+    anything is written. ``attrs`` (JSON-able, e.g. ``{"source_info": {...}}``) are
+    stored with the part. The part becomes visible to readers only once complete.
+    Returns a summary dict: part, samples, scenes, shards, bytes, files. Takes only
+    plain arguments, so it can run in another process or machine.
+    """
+    writer = PartWriter(url, part_name, attrs, overwrite=overwrite)
+    arrays, _n = validate_fields(samples, "sample", writer._dims)
+    scene_arrays, s = validate_fields(scenes, "scene", writer._dims)
+    _check_scene_index(arrays["scene_index"], s)
+    try:
+        writer.append(arrays, scene_arrays)
+        return writer.commit()
+    except BaseException:
+        writer.abort()
+        raise
