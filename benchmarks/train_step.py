@@ -33,11 +33,13 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from motioncnn_model.config import TrainConfig
 from motioncnn_model.dataset import MotionDataset
 from motioncnn_model.loader import BatchLoader
 from motioncnn_model.loss import mixture_nll
 from motioncnn_model.model import MotionCNN
 from motioncnn_model.sampler import EpochBatchSampler
+from motioncnn_model.train import build_optimizer, build_scheduler
 
 DEFAULT_REAL = Path(__file__).resolve().parents[2] / "shared/womd/motion_data_one_example.tfrecord"
 
@@ -48,7 +50,8 @@ def sync(device: torch.device) -> None:
 
 
 class Step:
-    """One training step of MotionCNN as ``motioncnn train`` runs it."""
+    """One training step of MotionCNN as ``motioncnn train`` runs it (the default
+    recipe's optimiser and schedule, built by the training code itself)."""
 
     def __init__(self, backbone: str, device: torch.device, compile_: bool) -> None:
         cuda = device.type == "cuda"
@@ -57,10 +60,9 @@ class Step:
         if cuda:
             self.model.to(memory_format=torch.channels_last)
         self.call = torch.compile(self.model) if compile_ else self.model
-        self.opt = torch.optim.AdamW(self.model.parameters(), lr=1e-3, weight_decay=1e-2)
-        self.sched = torch.optim.lr_scheduler.CosineAnnealingWarmRestarts(
-            self.opt, T_0=11350, eta_min=1e-5
-        )
+        recipe = TrainConfig(train=[], out="", backbone=backbone)
+        self.opt = build_optimizer(self.model, recipe)
+        self.sched = build_scheduler(self.opt, recipe)
         self.device = device
         self.amp = cuda
         self.cl = cuda

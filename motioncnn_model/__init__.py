@@ -17,8 +17,15 @@ cheap (no torch); the submodules need torch and timm (the ``model`` extra):
   (seeded, epoch-aware, rank-split, resumable).
 * :mod:`motioncnn_model.loader` -- :class:`~motioncnn_model.loader.BatchLoader` (uint8
   to the device, ``/255`` there; compressed chunks from the workers).
+* :mod:`motioncnn_model.config` -- :class:`~motioncnn_model.config.TrainConfig`, every
+  training option declared once (help, default, whether a resume may change it), and
+  the resume rules.
 * :mod:`motioncnn_model.train` -- the paper's recipe as a resumable
-  :class:`~motioncnn_model.train.Trainer` (``motioncnn train``).
+  :class:`~motioncnn_model.train.Trainer` (``motioncnn train``); its step loop is
+  :mod:`motioncnn_model.train_loop`, its records :mod:`motioncnn_model.run_log`, its
+  validation pass :mod:`motioncnn_model.validation`.
+* :mod:`motioncnn_model.distributed` -- torchrun's process group and the collectives of
+  a DDP run.
 * :mod:`motioncnn_model.checkpoint` -- atomic checkpoints, RNG state, ``load_model``.
 * :mod:`motioncnn_model.predict` -- per-sample predictions in the agent and world frames
   (``motioncnn predict``).
@@ -46,7 +53,7 @@ _LAZY = {
     "EpochBatchSampler": "motioncnn_model.sampler",
     "MotionDataset": "motioncnn_model.dataset",
     "MotionCNN": "motioncnn_model.model",
-    "TrainConfig": "motioncnn_model.train",
+    "TrainConfig": "motioncnn_model.config",
     "Trainer": "motioncnn_model.train",
     "load_model": "motioncnn_model.checkpoint",
     "mixture_nll": "motioncnn_model.loss",

@@ -9,8 +9,9 @@ falling back to a copy), so keeping the best checkpoint costs no second write.
 A training checkpoint (see :mod:`motioncnn_model.train`) is a dict with ``model``
 (state dict of the unwrapped model), ``model_config`` (:attr:`MotionCNN.config`),
 ``optimizer``, ``scheduler``, ``sampler`` (epoch and start batch), ``step``,
-``rng`` (:func:`rng_state`), ``config`` (the run's options), ``best`` and
-``format``. Everything in it loads with ``torch.load(weights_only=True)``.
+``rng`` (:func:`rng_state`; ``rng_ranks``: every DDP rank's), ``world_size``,
+``config`` (the run's options, :meth:`~motioncnn_model.config.TrainConfig.to_dict`),
+``best`` and ``format``. Everything in it loads with ``torch.load(weights_only=True)``.
 """
 
 from __future__ import annotations

@@ -31,7 +31,8 @@ dist = pytest.importorskip("torch.distributed")
 
 
 from motioncnn_model.checkpoint import load_checkpoint  # noqa: E402
-from motioncnn_model.train import TrainConfig, Trainer  # noqa: E402
+from motioncnn_model.config import TrainConfig  # noqa: E402
+from motioncnn_model.train import Trainer  # noqa: E402
 from rasterkit_cli.motioncnn import main  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[2]
@@ -40,7 +41,7 @@ needs_gloo = pytest.mark.skipif(not GLOO, reason="torch.distributed with gloo is
 BACKBONE = "test_convnext"  # a tiny timm ConvNeXt: LayerNorm, no batch norm
 BATCH = 4  # per rank; the single-process reference uses 2 x BATCH
 STEPS = 6  # 42 samples / global batch 8 = 5 steps per epoch: crosses an epoch boundary
-TIMEOUT = 180  # s per launch (a run takes ~10 s); ranks out of step would hang instead
+TIMEOUT = 180  # s per launch, far above a run's time; ranks out of step would hang instead
 
 
 @pytest.fixture(scope="session")
@@ -98,8 +99,9 @@ def loopback_env() -> dict[str, str]:
 
 
 def start_torchrun(args: list[str], nproc: int = 2) -> subprocess.Popen[str]:
-    """Start ``torchrun --nproc_per_node nproc -m motioncnn_model.train ARGS`` on
-    127.0.0.1, in a session of its own (so that a hang can be killed with its workers)."""
+    """Start ``torchrun --nproc_per_node nproc -m rasterkit_cli.motioncnn train --ddp
+    ARGS`` on 127.0.0.1, in a session of its own (so that a hang can be killed with its
+    workers)."""
     cmd = [
         sys.executable,
         "-m",
@@ -111,7 +113,9 @@ def start_torchrun(args: list[str], nproc: int = 2) -> subprocess.Popen[str]:
         "--master_port",
         str(free_port()),
         "-m",
-        "motioncnn_model.train",
+        "rasterkit_cli.motioncnn",
+        "train",
+        "--ddp",
         *args,
     ]
     env = {**os.environ, **loopback_env(), "PYTHONPATH": str(REPO)}
@@ -215,7 +219,7 @@ def test_two_ranks_match_one_process_with_the_global_batch(
 def _stop_worker(rank: int, opts: dict[str, Any], port: int) -> None:
     """One rank of the run that rank 1 stops with SIGTERM during step 3."""
     from motioncnn_model.checkpoint import rng_state
-    from motioncnn_model.train import distributed
+    from motioncnn_model.distributed import distributed
 
     os.environ.update(
         {

@@ -28,7 +28,7 @@ from motioncnn_model.evaluate import (
 )
 from motioncnn_model.metrics import REPORTED_OBJECT_TYPES, MetricsConfig, motion_metrics
 from rasterkit.store import open_store
-from rasterkit_cli.motioncnn_tools import evaluate_command
+from rasterkit_cli.motioncnn_evaluate import evaluate_command
 
 STEPS = [sc.measurement_step for sc in MetricsConfig().step_configurations]
 

@@ -13,7 +13,7 @@ from test_evaluate import example_store, predictions_from_store, shuffled
 
 from motioncnn_model import submission as sub
 from motioncnn_model.evaluate import subsample_2hz
-from rasterkit_cli.motioncnn_tools import submit_command
+from rasterkit_cli.motioncnn_submit import submit_command
 
 # An independent copy of motion_submission.proto's schema (waymo-open-dataset 1.6.7), as a
 # FileDescriptorProto in text format: the reference the module's descriptor is checked

@@ -25,8 +25,16 @@ from motioncnn_model.checkpoint import (  # noqa: E402
     rng_state,
     set_rng_state,
 )
-from motioncnn_model.train import TrainConfig, Trainer  # noqa: E402
+from motioncnn_model.config import (  # noqa: E402
+    FIXED_ON_RESUME,
+    TrainConfig,
+    check_resume,
+    declared_options,
+    option,
+)
+from motioncnn_model.train import Trainer  # noqa: E402
 from rasterkit_cli.motioncnn import main  # noqa: E402
+from rasterkit_cli.options import config_options, config_values  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -211,7 +219,7 @@ def test_train_cli_end_to_end(small_store, small_val_store, tmp_path: Path) -> N
         small_store,
         "--val",
         small_val_store,
-        "--out",
+        "-o",
         str(run),
         "--backbone",
         "test_resnet",
@@ -260,7 +268,7 @@ def test_train_cli_end_to_end(small_store, small_val_store, tmp_path: Path) -> N
             small_val_store,
             "--checkpoint",
             str(run / "best.pt"),
-            "--out",
+            "-o",
             str(preds_path),
             "--device",
             "cpu",
@@ -329,3 +337,130 @@ def test_overfits_real_samples(config, real_store, real_record: Path, tmp_path: 
     losses = train_losses(tmp_path / "overfit")
     first, last = losses[1], min(losses[s] for s in (10, 11, 12))
     assert last < 0.25 * first, losses
+
+
+# ------------------------------------------------ the options, declared once
+
+
+def test_every_config_field_is_a_documented_cli_option() -> None:
+    command = main.commands["train"]
+    params = {p.name: p for p in command.params}
+    fields = [d.name for d in declared_options(TrainConfig)]
+    assert set(params) == {*fields, "resume", "ddp"}
+    for name in fields:
+        assert params[name].help, f"--{name} has no help"
+    help_text = _runner().invoke(main, ["train", "--help"]).output
+    for name in ("--train", "-o, --out", "--n-modes", "--no-tensorboard", "--amp / --no-amp"):
+        assert name in help_text
+
+
+def _another(value: Any, field_type: type) -> Any:
+    """A value of the field's type that differs from ``value``."""
+    if isinstance(value, list):
+        return [*value, "/elsewhere.zarr"]
+    if field_type is bool:
+        return not value
+    if field_type is str:
+        return "valid_steps" if value == "none" else f"{value}-other"
+    return 0.5 if value is None else value + 1
+
+
+def test_resume_check_covers_exactly_the_fields_declared_not_resumable() -> None:
+    saved = TrainConfig(train=["/a.zarr"], out="/run").to_dict()
+    fixed = set()
+    for d in declared_options(TrainConfig):
+        changed = TrainConfig.from_dict({**saved, d.name: _another(saved[d.name], d.value_type)})
+        try:
+            check_resume(saved, changed)
+        except ValueError as exc:
+            assert d.name in str(exc)
+            fixed.add(d.name)
+    not_resumable = {d.name for d in declared_options(TrainConfig) if not d.spec.resumable}
+    assert fixed == not_resumable == set(FIXED_ON_RESUME)
+    assert {"train", "backbone", "batch_size", "lr", "seed"} <= fixed
+    assert not {"out", "steps", "workers", "device", "val"} & fixed
+
+
+def test_a_declared_field_is_all_a_new_option_needs() -> None:
+    """click options, their conversion back to field values, and the resume rule all
+    come from the dataclass declaration."""
+    import dataclasses
+
+    import click
+
+    @dataclasses.dataclass
+    class Toy:
+        stores: list[str] = option(  # noqa: RUF009
+            default_factory=list, help="Stores.", path="store", resumable=False
+        )
+        size: int = option(3, help="A size.", min=1, resumable=True)
+        mode: str = option("a", help="A mode.", choices=("a", "b"), resumable=True)
+        fast: bool = option(False, help="Go fast.", resumable=True)
+        colour: bool | None = option(None, help="Colour.", flag="colour", resumable=True)
+
+    seen: dict[str, Any] = {}
+
+    @click.command()
+    @config_options(Toy)
+    def command(**params: Any) -> None:
+        seen.update(config_values(Toy, params))
+
+    args = ["--stores", "x.zarr", "--stores", "s3://b/y.zarr", "--size", "5", "--fast"]
+    result = _runner().invoke(command, [*args, "--no-colour"])
+    assert result.exit_code == 0, result.output
+    assert seen == {
+        "stores": [os.path.abspath("x.zarr"), "s3://b/y.zarr"],
+        "size": 5,
+        "mode": "a",
+        "fast": True,
+        "colour": False,
+    }
+    assert _runner().invoke(command, ["--size", "0"]).exit_code == 2  # min=1
+    assert _runner().invoke(command, ["--mode", "c"]).exit_code == 2  # choices
+    assert [d.name for d in declared_options(Toy) if not d.spec.resumable] == ["stores"]
+
+
+def test_every_command_that_writes_takes_o_out() -> None:
+    """One output convention: -o/--out, named ``out``, on every motioncnn command that
+    writes a file or directory (train's run directory included)."""
+    writers = set()
+    for name, command in main.commands.items():
+        for param in command.params:
+            if param.name == "out":
+                assert param.opts[:2] == ["-o", "--out"], (name, param.opts)
+                writers.add(name)
+            else:
+                assert "-o" not in param.opts, (name, param.opts)
+    assert writers == {"train", "predict", "evaluate", "submit", "visualize"}
+
+
+def test_the_library_does_not_import_the_command_line() -> None:
+    """Imports flow one way: rasterkit_cli -> motioncnn_model, never back."""
+    import ast
+
+    package = REPO / "motioncnn_model"
+    for path in sorted(package.glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                names = [node.module or ""]
+            else:
+                continue
+            assert not any(n.split(".")[0] == "rasterkit_cli" for n in names), path.name
+    # the old entry point says where training went instead of silently doing nothing
+    proc = subprocess.run(
+        [sys.executable, "-m", "motioncnn_model.train"],
+        cwd=REPO,
+        env={**os.environ, "PYTHONPATH": str(REPO)},
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 1 and "motioncnn train" in proc.stderr
+
+
+def _runner() -> Any:
+    from click.testing import CliRunner
+
+    return CliRunner()

@@ -20,7 +20,7 @@ from motioncnn_model.visualize import (
     world_to_agent,
 )
 from rasterkit import viz
-from rasterkit_cli.motioncnn_tools import visualize_command
+from rasterkit_cli.motioncnn_visualize import visualize_command
 
 SCALE = 3
 

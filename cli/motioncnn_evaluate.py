@@ -1,0 +1,72 @@
+"""The ``motioncnn evaluate`` command: the WOMD motion metrics of predictions on a store."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import click
+
+from motioncnn_model.evaluate import PredictionMismatchError, evaluate, report_table, save_report
+from rasterkit_cli.common import CONTEXT
+from rasterkit_cli.motioncnn_inputs import (
+    load_predictions,
+    open_store,
+    predictions_option,
+    store_option,
+)
+from rasterkit_cli.options import device_option, out_option
+
+__all__ = ["evaluate_command"]
+
+
+@click.command("evaluate", context_settings=CONTEXT)
+@store_option
+@predictions_option(required=False)
+@click.option(
+    "--checkpoint",
+    type=click.Path(exists=True, dir_okay=False, path_type=Path),
+    default=None,
+    help="Instead of --predictions: run this model checkpoint on the store first.",
+)
+@device_option("Device for --checkpoint.")
+@out_option("Also write the metrics as a JSON report to this file.", required=False)
+@click.option(
+    "--batch-scenarios",
+    type=click.IntRange(min=1),
+    default=256,
+    show_default=True,
+    help="Scenarios per metrics batch (bounds memory; the result does not depend on it).",
+)
+def evaluate_command(
+    store_path: str,
+    predictions_path: Path | None,
+    checkpoint: Path | None,
+    device: str,
+    out: Path | None,
+    batch_scenarios: int,
+) -> None:
+    """Compute the WOMD motion metrics (minADE, minFDE, miss rate, overlap rate, mAP,
+    soft mAP per type and horizon, plus averages) of predictions on a store, print them
+    as a table and optionally save them as JSON.
+
+    Predictions are matched to the store's samples by (scenario_id, object_id); every
+    sample must have exactly one prediction.
+    """
+    store = open_store(store_path)
+    preds = load_predictions(store, predictions_path, checkpoint, device)
+    try:
+        results = evaluate(store, preds, batch_scenarios=batch_scenarios)
+    except PredictionMismatchError as exc:
+        raise click.ClickException(str(exc)) from exc
+    click.echo(report_table(results))
+    if out is not None:
+        info = {
+            "store": str(store_path),
+            "predictions": os.fspath(predictions_path or checkpoint),
+            "num_predictions": len(preds),
+            "num_modes": preds.num_modes,
+            "num_scenarios": len(set(preds.scenario_id.tolist())),
+        }
+        save_report(results, out, info)
+        click.echo(f"report written to {out}", err=True)

@@ -1,0 +1,81 @@
+"""The ``motioncnn visualize`` command: rasters with their predicted modes, as a PNG."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from rasterkit_cli.common import CONTEXT
+from rasterkit_cli.motioncnn_inputs import (
+    load_predictions,
+    open_store,
+    predictions_option,
+    store_option,
+)
+from rasterkit_cli.options import out_option
+
+__all__ = ["visualize_command"]
+
+
+@click.command("visualize", context_settings=CONTEXT)
+@store_option
+@predictions_option()
+@click.option(
+    "--index",
+    "-i",
+    "indices",
+    type=int,
+    multiple=True,
+    required=True,
+    help="Store sample index to draw (repeat for a grid of several).",
+)
+# --output: the option's former name, still accepted.
+@out_option("PNG file to write.", extra_names=("--output",))
+@click.option(
+    "--columns",
+    type=click.IntRange(min=1),
+    default=None,
+    help="Columns of the grid (default: about square).",
+)
+@click.option(
+    "--scale",
+    type=click.IntRange(min=1, max=8),
+    default=3,
+    show_default=True,
+    help="Enlargement of the raster.",
+)
+@click.option(
+    "--no-ground-truth",
+    is_flag=True,
+    help="Do not draw the ground-truth future.",
+)
+def visualize_command(
+    store_path: str,
+    predictions_path: Path,
+    indices: tuple[int, ...],
+    out: Path,
+    columns: int | None,
+    scale: int,
+    no_ground_truth: bool,
+) -> None:
+    """Draw samples' rasters with their predicted modes (coloured by mode, confidences in
+    the legend) and the ground truth, to a PNG."""
+    from motioncnn_model.visualize import render_predictions
+
+    store = open_store(store_path)
+    preds = load_predictions(store, predictions_path)
+    try:
+        path = render_predictions(
+            store,
+            preds,
+            list(indices),
+            out,
+            columns=columns,
+            scale=scale,
+            show_ground_truth=not no_ground_truth,
+        )
+    except (IndexError, KeyError) as exc:
+        message = exc.args[0] if exc.args else str(exc)
+        raise click.ClickException(str(message)) from exc
+    click.echo(f"wrote {path}")

@@ -1,0 +1,169 @@
+"""Options the ``motioncnn`` commands share, and options generated from a config dataclass.
+
+:func:`config_options` turns every field of a dataclass declared with
+:func:`motioncnn_model.config.option` (e.g. :class:`~motioncnn_model.config.TrainConfig`)
+into a click option: the flag is the field name with ``-`` for ``_`` (or the declared
+``flag``), the type, default and bounds come from the field, the help from its
+declaration. A ``bool`` defaulting to ``False`` is a plain flag; one defaulting to
+``True`` or ``None`` is a ``--x/--no-x`` pair; a list is a repeatable option. The click
+parameter names are the field names, so :func:`config_values` maps the command's
+arguments back to field values.
+
+The other decorators are the options several commands share: ``-o/--out`` (every
+command that writes a file or directory), ``--device``, ``--workers``, ``--batch-size``.
+This module imports no torch: ``motioncnn --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Collection, Mapping
+from pathlib import Path
+from typing import Any, TypeVar
+
+import click
+
+from motioncnn_model.config import DeclaredOption, declared_options, stores_of
+
+__all__ = [
+    "batch_size_option",
+    "config_options",
+    "config_values",
+    "device_option",
+    "given_on_command_line",
+    "missing_required",
+    "out_option",
+    "workers_option",
+]
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+# ------------------------------------------------------------------ shared options
+
+
+def out_option(
+    help: str,
+    *,
+    kind: str = "file",
+    required: bool = True,
+    extra_names: tuple[str, ...] = (),
+) -> Callable[[F], F]:
+    """``-o/--out``: where a command writes (``kind`` ``"file"`` or ``"dir"``), passed
+    as a :class:`~pathlib.Path` named ``out`` (None when optional and not given)."""
+    path = click.Path(dir_okay=kind != "file", file_okay=kind != "dir", path_type=Path)
+    return click.option("-o", "--out", *extra_names, "out", required=required, type=path, help=help)
+
+
+def device_option(help: str = "cpu, cuda, cuda:1, ... or auto.") -> Callable[[F], F]:
+    """``--device`` (auto: CUDA when available)."""
+    return click.option("--device", default="auto", show_default=True, help=help)
+
+
+def workers_option(default: int) -> Callable[[F], F]:
+    """``--workers`` (loader worker processes)."""
+    return click.option(
+        "--workers",
+        type=click.IntRange(min=0),
+        default=default,
+        show_default=True,
+        help="Loader worker processes (0: read in the main process).",
+    )
+
+
+def batch_size_option(default: int) -> Callable[[F], F]:
+    """``--batch-size``."""
+    return click.option(
+        "--batch-size",
+        type=click.IntRange(min=1),
+        default=default,
+        show_default=True,
+        help="Samples per batch.",
+    )
+
+
+# ------------------------------------------------------- options from a config class
+
+
+def config_options(cls: type, *, required: Collection[str] = ()) -> Callable[[F], F]:
+    """Decorate a command with one option per declared field of ``cls``, in field
+    order; the fields named in ``required`` must be given on the command line (other
+    fields without a default are left for the command to check, see
+    :func:`missing_required`)."""
+    decorators = [_click_option(d, d.name in required) for d in declared_options(cls)]
+
+    def decorate(f: F) -> F:
+        for deco in reversed(decorators):
+            f = deco(f)
+        return f
+
+    return decorate
+
+
+def _click_option(d: DeclaredOption, required: bool) -> Callable[[F], F]:
+    """The click option of one declared field."""
+    spec = d.spec
+    long = "--" + (spec.flag or d.name.replace("_", "-"))
+    names = [spec.short, long] if spec.short else [long]
+    kw: dict[str, Any] = {"help": spec.help, "metavar": spec.metavar, "required": required}
+    if d.value_type is bool:
+        if d.default is False:
+            kw.update(is_flag=True, default=False)
+        else:  # True or None (None: decided by the code, e.g. on for CUDA)
+            names[-1] = f"{long}/--no-{long[2:]}"
+            kw.update(default=d.default, show_default=d.default is not None)
+    else:
+        kw["type"] = _click_type(d)
+        if d.multiple:
+            kw["multiple"] = True
+        elif not d.required:
+            kw.update(default=d.default, show_default=d.default is not None)
+    return click.option(*names, d.name, **kw)
+
+
+def _click_type(d: DeclaredOption) -> Any:
+    """The click type of a non-boolean field: a choice, a bounded number, a path."""
+    spec = d.spec
+    if spec.choices is not None:
+        return click.Choice(list(spec.choices))
+    if spec.path in ("file", "dir"):
+        return click.Path(dir_okay=spec.path == "dir", file_okay=spec.path == "file")
+    if spec.min is not None or spec.max is not None:
+        if d.value_type is int:
+            return click.IntRange(min=spec.min, max=spec.max)
+        return click.FloatRange(min=spec.min, max=spec.max)
+    return d.value_type
+
+
+def config_values(cls: type, params: Mapping[str, Any]) -> dict[str, Any]:
+    """The field values of the command's arguments ``params`` (one per declared field
+    of ``cls``): repeated options as lists, paths absolute (store URLs kept)."""
+    values = {}
+    for d in declared_options(cls):
+        value = params[d.name]
+        if d.multiple:
+            value = list(value)
+        if value is not None and d.spec.path == "store":
+            value = stores_of(value)
+        elif value is not None and d.spec.path in ("file", "dir"):
+            value = os.path.abspath(value)
+        values[d.name] = value
+    return values
+
+
+def missing_required(cls: type, values: Mapping[str, Any]) -> list[str]:
+    """The flags of the fields of ``cls`` that have no default and no value (an empty
+    list counts as none) in ``values``."""
+    return [
+        "--" + (d.spec.flag or d.name.replace("_", "-"))
+        for d in declared_options(cls)
+        if d.required and not values.get(d.name)
+    ]
+
+
+def given_on_command_line(ctx: click.Context, names: Collection[str]) -> set[str]:
+    """The parameters among ``names`` that were given on the command line (not
+    defaults)."""
+    from click.core import ParameterSource
+
+    return {n for n in names if ctx.get_parameter_source(n) == ParameterSource.COMMANDLINE}

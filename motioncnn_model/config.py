@@ -1,0 +1,305 @@
+"""The options of a training run, each declared once, and the rules for resuming a run.
+
+:class:`TrainConfig` is the one declaration of the training options. Every field is an
+:func:`option`: its name, type and default are the dataclass field's, and its
+:class:`Option` metadata holds the rest (help text, flag name if it differs, short flag,
+metavar, bounds or choices, whether the value is a path, and whether a resumed run may
+change it). From that one declaration:
+
+* ``motioncnn train`` generates its command-line options
+  (:func:`rasterkit_cli.options.config_options`);
+* ``config.json`` stores :meth:`TrainConfig.to_dict` under ``"options"``;
+* a resumed run is checked by :func:`check_resume` against :data:`FIXED_ON_RESUME`, the
+  fields declared ``resumable=False``.
+
+Adding an option is one new field here (and the code that uses it).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import typing
+from collections.abc import Mapping, Sequence
+from dataclasses import MISSING, dataclass
+from typing import Any, Literal
+
+__all__ = [
+    "DEFAULT_STEPS",
+    "FIXED_ON_RESUME",
+    "DeclaredOption",
+    "Option",
+    "TrainConfig",
+    "check_resume",
+    "declared_options",
+    "merge_resume_options",
+    "option",
+    "stores_of",
+]
+
+#: The paper's schedule length: 60 epochs of 5,675 iterations (1/8 of WOMD, batch 48).
+DEFAULT_STEPS = 340_500
+
+#: The key of the :class:`Option` in a field's metadata.
+OPTION_KEY = "option"
+
+#: The values of ``loss_normalize`` (see :mod:`motioncnn_model.loss`).
+LOSS_NORMALIZE = ("none", "valid_steps")
+
+
+@dataclass(frozen=True)
+class Option:
+    """How a config field is offered and treated, beside its name, type and default.
+
+    Attributes:
+        help: the command-line help (also the field's documentation).
+        resumable: whether a resumed run may change the value (``False``: the option
+            defines what is trained, see :func:`check_resume`).
+        flag: the long flag without ``--`` if it is not the field name with ``-`` for
+            ``_`` (a boolean that defaults to ``True`` or ``None`` also gets
+            ``--no-FLAG``).
+        short: a short flag, e.g. ``"-o"``.
+        metavar: the value's name in the help.
+        choices: the allowed values (strings).
+        min, max: inclusive bounds of a number.
+        path: ``"file"`` or ``"dir"``: a local path, stored absolute; ``"store"``: store
+            paths or URLs, paths stored absolute (see :func:`stores_of`).
+    """
+
+    help: str
+    resumable: bool
+    flag: str | None = None
+    short: str | None = None
+    metavar: str | None = None
+    choices: tuple[str, ...] | None = None
+    min: float | None = None
+    max: float | None = None
+    path: Literal["file", "dir", "store"] | None = None
+
+
+def option(default: Any = MISSING, *, default_factory: Any = MISSING, **spec: Any) -> Any:
+    """A dataclass field declared as an option: ``default`` (or ``default_factory``;
+    neither: required) and the :class:`Option` arguments ``spec``."""
+    return dataclasses.field(
+        default=default, default_factory=default_factory, metadata={OPTION_KEY: Option(**spec)}
+    )
+
+
+@dataclass
+class TrainConfig:
+    """Every option of a training run (the CLI's options, one to one).
+
+    ``steps`` wins over ``epochs``; with neither, :data:`DEFAULT_STEPS`. ``amp`` and
+    ``channels_last`` default to on for CUDA, off otherwise. ``val_every`` /
+    ``checkpoint_every`` of 0 mean only at the end. ``val_limit`` validates on a fixed
+    random subset of that many samples; ``train_fraction`` trains on a fixed random
+    fraction of the training stores. The field order is the key order of config.json.
+    """
+
+    # (RUF009: option() returns a dataclasses.field; a list default is a factory.)
+    train: list[str] = option(  # noqa: RUF009
+        help="Training store (repeatable).", path="store", metavar="STORE", resumable=False
+    )
+    out: str = option(help="Run directory.", short="-o", path="dir", resumable=True)
+    val: list[str] = option(  # noqa: RUF009
+        default_factory=list,
+        help="Validation store (repeatable).",
+        path="store",
+        metavar="STORE",
+        resumable=True,
+    )
+    backbone: str = option("xception71", help="timm model name.", resumable=False)
+    pretrained: bool = option(
+        False, help="Download timm's ImageNet weights (at the start of a run).", resumable=True
+    )
+    weights: str | None = option(
+        None,
+        help="Local backbone or MotionCNN weights (at the start of a run).",
+        path="file",
+        resumable=True,
+    )
+    n_modes: int = option(6, help="Predicted trajectories (K).", min=1, resumable=False)
+    batch_size: int = option(
+        48, help="Samples per step (per process under --ddp).", min=1, resumable=False
+    )
+    lr: float = option(1e-3, help="AdamW learning rate.", resumable=False)
+    weight_decay: float = option(1e-2, help="AdamW weight decay.", resumable=False)
+    t0: int = option(
+        11_350, help="CosineAnnealingWarmRestarts T_0 (iterations).", min=1, resumable=False
+    )
+    t_mult: int = option(1, help="CosineAnnealingWarmRestarts T_mult.", min=1, resumable=False)
+    eta_min: float = option(
+        1e-5, help="CosineAnnealingWarmRestarts eta_min (lowest lr).", resumable=False
+    )
+    steps: int | None = option(
+        None, help=f"Iterations [{DEFAULT_STEPS}, the paper's].", min=0, resumable=True
+    )
+    epochs: float | None = option(None, help="Epochs instead of --steps.", resumable=True)
+    val_every: int = option(
+        2000, help="Validate every M steps (0: only at the end).", min=0, resumable=True
+    )
+    val_limit: int | None = option(
+        None, help="Validate on a fixed random subset of N samples.", min=1, resumable=True
+    )
+    val_batch_size: int | None = option(
+        None, help="Validation batch size [--batch-size].", min=1, resumable=True
+    )
+    train_fraction: float | None = option(
+        None, help="Train on a fixed random fraction.", min=0, max=1, resumable=False
+    )
+    checkpoint_every: int = option(
+        1000, help="Checkpoint every M steps (0: only at the end).", min=0, resumable=True
+    )
+    log_every: int = option(50, help="Metrics line every M steps.", min=1, resumable=True)
+    workers: int = option(
+        4, help="Loader worker processes (0: read in the main process).", min=0, resumable=True
+    )
+    transport: str = option(
+        "auto",
+        help="How rasters leave the workers.",
+        choices=("auto", "compressed", "packed", "raw"),
+        resumable=True,
+    )
+    seed: int = option(0, help="Sampler order, augmentation, initial weights.", resumable=False)
+    device: str = option("auto", help="cpu, cuda, cuda:1, ... or auto.", resumable=True)
+    amp: bool | None = option(None, help="bf16 autocast [on for CUDA].", resumable=True)
+    channels_last: bool | None = option(
+        None, help="Channels-last memory format [on for CUDA].", resumable=True
+    )
+    compile: bool = option(False, help="torch.compile the model.", resumable=True)
+    loss_normalize: str = option(
+        "none",
+        help="none: the authors' sum over valid steps.",
+        choices=LOSS_NORMALIZE,
+        resumable=False,
+    )
+    transpose_hw: bool = option(
+        False, help="Feed (C, W, H) like the authors' code.", resumable=False
+    )
+    mirror_p: float = option(
+        0.0, help="Mirror augmentation probability.", min=0, max=1, resumable=False
+    )
+    grad_clip: float | None = option(None, help="Clip the gradient norm.", resumable=False)
+    tensorboard: bool = option(True, help="Write TensorBoard events.", resumable=True)
+    progress: bool | None = option(
+        None,
+        help="A progress bar, or plain lines on stderr [a bar on a terminal].",
+        resumable=True,
+    )
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-able options (the ``options`` of config.json and of a checkpoint)."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> TrainConfig:
+        """Options from :meth:`to_dict` output (unknown keys are ignored)."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in names})
+
+    def check(self) -> None:
+        """Raise :class:`ValueError` for options no run can start with."""
+        if not self.train:
+            raise ValueError("no training store given")
+        if self.loss_normalize not in LOSS_NORMALIZE:
+            raise ValueError("loss_normalize must be 'none' or 'valid_steps'")
+
+
+@dataclass(frozen=True)
+class DeclaredOption:
+    """One declared field, resolved: what a command-line generator needs.
+
+    ``value_type`` is ``str``, ``int``, ``float`` or ``bool`` (of the items, for a list);
+    ``multiple``: the field is a list; ``optional``: ``None`` is allowed; ``required``:
+    the field has no default (``default`` is then :data:`dataclasses.MISSING`).
+    """
+
+    name: str
+    value_type: type
+    multiple: bool
+    optional: bool
+    required: bool
+    default: Any
+    spec: Option
+
+
+def _resolve_type(hint: Any) -> tuple[type, bool, bool]:
+    """``(value type, multiple, optional)`` of a field's type hint."""
+    optional = False
+    args = typing.get_args(hint)
+    if type(None) in args:
+        optional = True
+        (hint,) = [a for a in args if a is not type(None)]
+    if typing.get_origin(hint) is list:
+        (item,) = typing.get_args(hint)
+        return item, True, optional
+    if hint not in (str, int, float, bool):
+        raise TypeError(f"option type {hint!r} is not supported")
+    return hint, False, optional
+
+
+def declared_options(cls: type = TrainConfig) -> tuple[DeclaredOption, ...]:
+    """The fields of the config dataclass ``cls``, in order, with their :class:`Option`.
+
+    Raises :class:`TypeError` for a field declared without :func:`option`.
+    """
+    hints = typing.get_type_hints(cls)
+    out = []
+    for f in dataclasses.fields(cls):
+        spec = f.metadata.get(OPTION_KEY)
+        if not isinstance(spec, Option):
+            raise TypeError(f"{cls.__name__}.{f.name} is not declared with option()")
+        value_type, multiple, optional = _resolve_type(hints[f.name])
+        if f.default is not MISSING:
+            default = f.default
+        elif f.default_factory is not MISSING:
+            default = f.default_factory()
+        else:
+            default = MISSING
+        out.append(
+            DeclaredOption(
+                name=f.name,
+                value_type=value_type,
+                multiple=multiple,
+                optional=optional,
+                required=default is MISSING,
+                default=default,
+                spec=spec,
+            )
+        )
+    return tuple(out)
+
+
+#: Options that must not change when a run is resumed (they define what is trained):
+#: the fields declared ``resumable=False``.
+FIXED_ON_RESUME: tuple[str, ...] = tuple(
+    d.name for d in declared_options(TrainConfig) if not d.spec.resumable
+)
+
+
+def check_resume(saved: Mapping[str, Any], config: TrainConfig) -> None:
+    """Raise :class:`ValueError` if ``config`` changes an option of :data:`FIXED_ON_RESUME`
+    from the run's ``saved`` options (store lists compare as absolute paths)."""
+    now = config.to_dict()
+    diffs = [k for k in FIXED_ON_RESUME if _norm(saved.get(k)) != _norm(now.get(k))]
+    if diffs:
+        detail = ", ".join(f"{k}: {saved.get(k)!r} -> {now.get(k)!r}" for k in diffs)
+        raise ValueError(f"cannot resume with different options ({detail})")
+
+
+def _norm(value: Any) -> Any:
+    if isinstance(value, (list, tuple)):
+        return [os.path.abspath(v) if isinstance(v, str) else v for v in value]
+    return value
+
+
+def merge_resume_options(saved: Mapping[str, Any], given: Mapping[str, Any]) -> TrainConfig:
+    """The config of a resumed run: the saved options with ``given`` ones on top."""
+    base = dict(saved)
+    base.update(given)
+    return TrainConfig.from_dict(base)
+
+
+def stores_of(paths: Sequence[str]) -> list[str]:
+    """Absolute store paths (URLs kept), for configs that survive a change of cwd."""
+    return [p if "://" in p else os.path.abspath(p) for p in paths]

@@ -1,0 +1,184 @@
+"""The step loop of a training run: when to log, validate, checkpoint and stop.
+
+:class:`TrainingLoop` drives a :class:`~motioncnn_model.train.Trainer` (which holds the
+model, the optimiser, the loaders and the run's position) from its current step to
+``total_steps``: a metrics line every ``log_every`` steps, a validation (and checkpoint)
+every ``val_every`` steps, a checkpoint every ``checkpoint_every`` steps, the final
+validation and checkpoint at the end. SIGTERM (and, under DDP, SIGINT) asks for a stop
+at the end of the step, agreed on by all ranks, with a checkpoint; a KeyboardInterrupt
+on one process saves before it propagates.
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import threading
+import time
+from typing import TYPE_CHECKING, Any
+
+import torch
+
+from motioncnn_model.run_log import RunLog
+
+if TYPE_CHECKING:
+    from motioncnn_model.train import Trainer
+
+__all__ = ["TrainingLoop"]
+
+
+class _LossWindow:
+    """The training losses since the last metrics line: summed on the device (no sync
+    per step), with the steps, samples and start time of the window."""
+
+    def __init__(self, device: torch.device) -> None:
+        self.loss = torch.zeros((), device=device)
+        self.reset()
+
+    def add(self, loss: torch.Tensor, samples: int) -> None:
+        """Count one step's (detached) ``loss`` over ``samples`` samples."""
+        self.loss += loss
+        self.steps += 1
+        self.samples += samples
+
+    def reset(self) -> None:
+        """Start a new window now."""
+        self.loss.zero_()
+        self.steps, self.samples = 0, 0
+        self.t0 = time.perf_counter()
+
+
+class TrainingLoop:
+    """One ``fit()`` of ``trainer``: :meth:`run` trains it to the end or to a stop."""
+
+    def __init__(self, trainer: Trainer) -> None:
+        self.trainer = trainer
+        self.last_val: dict[str, float] | None = None
+        self._stop = False  # agreed by all ranks (see _sync_stop)
+        self._stop_requested = False  # set by the signal handlers, on this rank
+
+    def run(self) -> dict[str, Any]:
+        """Train to ``total_steps`` (or until a stop request); returns the summary:
+        ``status`` (``"finished"`` or ``"stopped"``), ``step``, ``epoch``,
+        ``best_val_loss``, ``last_val`` and ``out``. Closes the loaders at the end."""
+        t = self.trainer
+        cfg = t.config
+        log = RunLog(
+            t.out,
+            enabled=t.is_main,
+            resume_step=t.resumed_from,
+            tensorboard=cfg.tensorboard,
+            progress=cfg.progress,
+            total_steps=t.total_steps,
+            step=t.step,
+        )
+        if t.resumed_from is not None:
+            log.resumed(t.step, t.epoch)
+        old_handlers = self._install_stop_handlers()
+        t.saved_step = t.step
+        try:
+            status = self._epochs(log)
+        except KeyboardInterrupt:
+            # (Under DDP SIGINT is a stop request; an interrupt that still gets here may
+            # have left the ranks out of step, so no collective save is attempted.)
+            if not t.distributed:
+                if t.step != t.saved_step:
+                    t.save()
+                log.note(f"interrupted at step {t.step}; checkpoint saved")
+            raise
+        finally:
+            for signum, handler in old_handlers.items():
+                signal.signal(signum, handler)
+            log.close()
+            t.loader.close()
+            if t.val_loader is not None:
+                t.val_loader.close()
+        return {
+            "status": status,
+            "step": t.step,
+            "epoch": t.epoch,
+            "best_val_loss": t.best if math.isfinite(t.best) else None,
+            "last_val": self.last_val,
+            "out": str(t.out),
+        }
+
+    def _install_stop_handlers(self) -> dict[int, Any]:
+        """Make SIGTERM ask for a stop at the end of the step (with a checkpoint); under
+        DDP SIGINT too: a KeyboardInterrupt at an arbitrary point on each rank could
+        leave the ranks in different collectives, so the stop is agreed on instead.
+        Returns the previous handlers (none outside the main thread)."""
+        if threading.current_thread() is not threading.main_thread():
+            return {}
+        signums = [signal.SIGTERM] + ([signal.SIGINT] if self.trainer.distributed else [])
+        return {signum: signal.signal(signum, self._request_stop) for signum in signums}
+
+    def _request_stop(self, *_: Any) -> None:
+        self._stop_requested = True
+
+    def _sync_stop(self) -> None:
+        """``_stop`` := whether any rank was asked to stop (a collective under DDP)."""
+        self._stop = self.trainer.ranks.any(self._stop_requested)
+
+    def _epochs(self, log: RunLog) -> str:
+        """The epochs up to ``total_steps`` or a stop, then the final validation and
+        checkpoint (or the stop's checkpoint); returns ``"finished"`` or ``"stopped"``."""
+        t = self.trainer
+        window = _LossWindow(t.device)
+        while t.step < t.total_steps and not self._stop:
+            t.sampler.set_epoch(t.epoch, t.batch_in_epoch)
+            if self._epoch(log, window):
+                t.epoch += 1
+                t.batch_in_epoch = 0
+        if self._stop and t.step < t.total_steps:
+            t.save()
+            log.note(f"stopped at step {t.step}; checkpoint saved")
+            return "stopped"
+        self.last_val = self._validate_and_save(log)
+        return "finished"
+
+    def _epoch(self, log: RunLog, window: _LossWindow) -> bool:
+        """Steps through the rest of the epoch, with the metrics lines, validations and
+        checkpoints due; True if the epoch ran out, False at the last step or a stop."""
+        t = self.trainer
+        cfg = t.config
+        for batch in t.loader:
+            loss = t.train_step(batch)
+            t.step += 1
+            t.batch_in_epoch += 1
+            window.add(loss, int(batch["index"].shape[0]))
+            log.step()
+            if t.step % max(cfg.log_every, 1) == 0 or t.step == t.total_steps:
+                self._log_train(log, window)
+            done = t.step >= t.total_steps
+            if cfg.val_every and t.step % cfg.val_every == 0 and not done:
+                self.last_val = self._validate_and_save(log)
+            elif cfg.checkpoint_every and t.step % cfg.checkpoint_every == 0:
+                t.save()
+            self._sync_stop()
+            if done or self._stop:
+                return False
+        return True
+
+    def _log_train(self, log: RunLog, window: _LossWindow) -> None:
+        """A training metrics line: the window's mean loss over all ranks, the learning
+        rate and the samples/s of all ranks; then a new window."""
+        t = self.trainer
+        mean = float(t.ranks.all_reduce(window.loss)) / (window.steps * t.world_size)
+        dt = time.perf_counter() - window.t0
+        rate = window.samples * t.world_size / max(dt, 1e-9)
+        log.train(t.step, t.epoch, mean, t.scheduler.get_last_lr()[0], rate)
+        window.reset()
+
+    def _validate_and_save(self, log: RunLog) -> dict[str, float] | None:
+        """Validate (if there is a validation set), log it, and checkpoint (best.pt too
+        when the validation loss improved)."""
+        t = self.trainer
+        val = t.validate()
+        improved = False
+        if val is not None:
+            log.validation(t.step, val)
+            if val["loss"] < t.best:
+                t.best = val["loss"]
+                improved = True
+        t.save(best=improved)
+        return val
