@@ -30,8 +30,7 @@ __all__ = ["visualize_command"]
     required=True,
     help="Store sample index to draw (repeat for a grid of several).",
 )
-# --output: the option's former name, still accepted.
-@out_option("PNG file to write.", extra_names=("--output",))
+@out_option("PNG file to write.")
 @click.option(
     "--columns",
     type=click.IntRange(min=1),

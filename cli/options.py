@@ -47,12 +47,11 @@ def out_option(
     *,
     kind: str = "file",
     required: bool = True,
-    extra_names: tuple[str, ...] = (),
 ) -> Callable[[F], F]:
     """``-o/--out``: where a command writes (``kind`` ``"file"`` or ``"dir"``), passed
     as a :class:`~pathlib.Path` named ``out`` (None when optional and not given)."""
     path = click.Path(dir_okay=kind != "file", file_okay=kind != "dir", path_type=Path)
-    return click.option("-o", "--out", *extra_names, "out", required=required, type=path, help=help)
+    return click.option("-o", "--out", "out", required=required, type=path, help=help)
 
 
 def device_option(help: str = "cpu, cuda, cuda:1, ... or auto.") -> Callable[[F], F]:

@@ -33,6 +33,7 @@ from motioncnn_model.config import (  # noqa: E402
     option,
 )
 from motioncnn_model.train import Trainer  # noqa: E402
+from rasterkit.executors import SINGLE_THREAD_ENV  # noqa: E402
 from rasterkit_cli.motioncnn import main  # noqa: E402
 from rasterkit_cli.options import config_options, config_values  # noqa: E402
 
@@ -66,6 +67,21 @@ def config(small_store: str) -> Any:
     return config
 
 
+@pytest.fixture
+def one_thread() -> Any:
+    """torch on one thread in this process and in the training subprocesses, so that
+    their float reductions agree whatever an earlier import set the thread variables to."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def subprocess_env() -> dict[str, str]:
+    """The environment of a training subprocess: one thread (see :func:`one_thread`)."""
+    return {**os.environ, **SINGLE_THREAD_ENV, "PYTHONPATH": str(REPO)}
+
+
 def train_losses(run: Path) -> dict[int, float]:
     out = {}
     for line in (run / "metrics.jsonl").read_text().splitlines():
@@ -81,7 +97,7 @@ class Crash(Exception):
 
 
 @pytest.mark.slow
-def test_resume_after_kill_equals_uninterrupted(config, tmp_path: Path) -> None:
+def test_resume_after_kill_equals_uninterrupted(config, one_thread, tmp_path: Path) -> None:
     # 42 samples / batch 8 = 5 steps per epoch: the 8 steps cross an epoch boundary.
     whole = tmp_path / "whole"
     summary = Trainer(config(whole)).fit()
@@ -103,7 +119,7 @@ def test_resume_after_kill_equals_uninterrupted(config, tmp_path: Path) -> None:
     assert max(train_losses(killed)) == 6  # steps 5, 6 were logged, then lost
 
     # Resume N/2 more in a fresh process, through the CLI, options from config.json.
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    env = subprocess_env()
     proc = subprocess.run(
         [
             sys.executable,
@@ -182,7 +198,7 @@ while True:
 @pytest.mark.slow
 def test_checkpoint_survives_kill_9(tmp_path: Path) -> None:
     path = tmp_path / "last.pt"
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    env = subprocess_env()
     proc = subprocess.Popen(
         [sys.executable, "-c", _WRITER, str(path)],
         stdout=subprocess.PIPE,

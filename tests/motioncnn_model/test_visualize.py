@@ -148,6 +148,6 @@ def test_cli_visualize_writes_a_png(store, tmp_path):
     result = CliRunner().invoke(visualize_command, [*args, "--index", "999"])
     assert result.exit_code != 0 and "out of range" in result.output
     help_text = CliRunner().invoke(visualize_command, ["--help"]).output
-    for option in ("--store", "--predictions", "--index", "--output", "--scale"):
+    for option in ("--store", "--predictions", "--index", "--out", "--scale"):
         assert option in help_text
     assert viz.save_png  # the PNG writer used
