@@ -1,13 +1,14 @@
-"""Options the ``motioncnn`` commands share, and options generated from a config dataclass.
+"""Options the ``motioncnn`` and ``rasterkit`` commands share, and options generated
+from an option dataclass.
 
 :func:`config_options` turns every field of a dataclass declared with
-:func:`motioncnn_model.config.option` (e.g. :class:`~motioncnn_model.config.TrainConfig`)
-into a click option: the flag is the field name with ``-`` for ``_`` (or the declared
-``flag``), the type, default and bounds come from the field, the help from its
-declaration. A ``bool`` defaulting to ``False`` is a plain flag; one defaulting to
-``True`` or ``None`` is a ``--x/--no-x`` pair; a list is a repeatable option. The click
-parameter names are the field names, so :func:`config_values` maps the command's
-arguments back to field values.
+:func:`rasterkit.options.option` (:class:`~motioncnn_model.config.TrainConfig`,
+:class:`~rasterkit.convert.ConvertOptions`) into a click option: the flag is the field
+name with ``-`` for ``_`` (or the declared ``flag``), the type, default and bounds come
+from the field, the help from its declaration. A ``bool`` defaulting to ``False`` is a
+plain flag; one defaulting to ``True`` or ``None`` is a ``--x/--no-x`` pair; a list is
+a repeatable option. The click parameter names are the field names, so
+:func:`config_values` maps the command's arguments back to field values.
 
 The other decorators are the options several commands share: ``-o/--out`` (every
 command that writes a file or directory), ``--device``, ``--workers``, ``--batch-size``.
@@ -23,7 +24,8 @@ from typing import Any, TypeVar
 
 import click
 
-from motioncnn_model.config import DeclaredOption, declared_options, stores_of
+from motioncnn_model.config import stores_of
+from rasterkit.options import DeclaredOption, declared_options
 
 __all__ = [
     "batch_size_option",
@@ -84,12 +86,14 @@ def batch_size_option(default: int) -> Callable[[F], F]:
 # ------------------------------------------------------- options from a config class
 
 
-def config_options(cls: type, *, required: Collection[str] = ()) -> Callable[[F], F]:
-    """Decorate a command with one option per declared field of ``cls``, in field
-    order; the fields named in ``required`` must be given on the command line (other
-    fields without a default are left for the command to check, see
-    :func:`missing_required`)."""
-    decorators = [_click_option(d, d.name in required) for d in declared_options(cls)]
+def config_options(
+    cls: type, *, required: Collection[str] = (), exclude: Collection[str] = ()
+) -> Callable[[F], F]:
+    """Decorate a command with one option per declared field of ``cls`` (but those in
+    ``exclude`` and those declared ``cli=False``), in field order; the fields named in
+    ``required`` must be given on the command line (other fields without a default are
+    left for the command to check, see :func:`missing_required`)."""
+    decorators = [_click_option(d, d.name in required) for d in _on_command_line(cls, exclude)]
 
     def decorate(f: F) -> F:
         for deco in reversed(decorators):
@@ -99,10 +103,15 @@ def config_options(cls: type, *, required: Collection[str] = ()) -> Callable[[F]
     return decorate
 
 
+def _on_command_line(cls: type, exclude: Collection[str] = ()) -> list[DeclaredOption]:
+    """The declared fields of ``cls`` that the command line offers."""
+    return [d for d in declared_options(cls, exclude=exclude) if d.spec.cli]
+
+
 def _click_option(d: DeclaredOption, required: bool) -> Callable[[F], F]:
     """The click option of one declared field."""
     spec = d.spec
-    long = "--" + (spec.flag or d.name.replace("_", "-"))
+    long = d.long_flag
     names = [spec.short, long] if spec.short else [long]
     kw: dict[str, Any] = {"help": spec.help, "metavar": spec.metavar, "required": required}
     if d.value_type is bool:
@@ -134,11 +143,14 @@ def _click_type(d: DeclaredOption) -> Any:
     return d.value_type
 
 
-def config_values(cls: type, params: Mapping[str, Any]) -> dict[str, Any]:
-    """The field values of the command's arguments ``params`` (one per declared field
-    of ``cls``): repeated options as lists, paths absolute (store URLs kept)."""
+def config_values(
+    cls: type, params: Mapping[str, Any], *, exclude: Collection[str] = ()
+) -> dict[str, Any]:
+    """The field values of the command's arguments ``params`` (one per field of ``cls``
+    that :func:`config_options` made an option of): repeated options as lists, paths
+    absolute (store URLs kept)."""
     values = {}
-    for d in declared_options(cls):
+    for d in _on_command_line(cls, exclude):
         value = params[d.name]
         if d.multiple:
             value = list(value)
@@ -153,11 +165,7 @@ def config_values(cls: type, params: Mapping[str, Any]) -> dict[str, Any]:
 def missing_required(cls: type, values: Mapping[str, Any]) -> list[str]:
     """The flags of the fields of ``cls`` that have no default and no value (an empty
     list counts as none) in ``values``."""
-    return [
-        "--" + (d.spec.flag or d.name.replace("_", "-"))
-        for d in declared_options(cls)
-        if d.required and not values.get(d.name)
-    ]
+    return [d.long_flag for d in _on_command_line(cls) if d.required and not values.get(d.name)]
 
 
 def given_on_command_line(ctx: click.Context, names: Collection[str]) -> set[str]:

@@ -7,9 +7,8 @@ import json
 import logging
 import sys
 import tempfile
-import typing
 from collections import Counter
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -18,6 +17,7 @@ import click
 from rasterkit.errors import RasterkitError
 from rasterkit.executors import single_thread_environment
 from rasterkit_cli.common import CONTEXT
+from rasterkit_cli.options import config_options
 
 if TYPE_CHECKING:
     from rasterkit.convert import ConvertSummary, ShardResult
@@ -29,7 +29,7 @@ if TYPE_CHECKING:
 single_thread_environment()
 
 # The conversion options are declared once, in ConvertOptions; `convert`'s click
-# options are made from them (see conversion_options), so they are needed here.
+# options are made from them (rasterkit_cli.options.config_options), so they are needed here.
 from rasterkit.convert import ConvertOptions  # noqa: E402
 
 
@@ -98,29 +98,6 @@ class _Progress:
         self.close()
 
 
-def conversion_options(command: Callable[..., Any]) -> Callable[..., Any]:
-    """Add one click option per conversion option (the fields of
-    :class:`~rasterkit.convert.ConvertOptions` that have a flag), in their order; each
-    passes its value under the field's name."""
-    for name, hint, default, info in reversed(ConvertOptions.option_fields()):
-        if info.flag is None:
-            continue
-        kind = next((a for a in typing.get_args(hint) if a is not type(None)), hint)
-        if kind is bool:
-            decorator = click.option(info.flag, name, is_flag=True, help=info.help)
-        else:
-            decorator = click.option(
-                info.flag,
-                name,
-                type=click.Choice(info.choices) if info.choices else kind,
-                default=default,
-                show_default=default is not None,
-                help=info.help,
-            )
-        command = decorator(command)
-    return command
-
-
 @main.command(context_settings=CONTEXT)
 @click.argument("paths", nargs=-1, required=True, metavar="INPUTS... OUTPUT.zarr")
 @click.option(
@@ -156,7 +133,7 @@ def conversion_options(command: Callable[..., Any]) -> Callable[..., Any]:
     metavar="LAYER.PARAM=VALUE",
     help="Override a layer parameter, e.g. roadmap.stop_sign_radius=2 (repeatable).",
 )
-@conversion_options
+@config_options(ConvertOptions, exclude=("spec",))
 @click.option("--overwrite", is_flag=True, help="Replace an existing store.")
 @click.option("--resume", is_flag=True, help="Continue an interrupted conversion.")
 @click.option("--quiet", "-q", is_flag=True, help="No progress output.")

@@ -1,10 +1,10 @@
 """The options of a training run, each declared once, and the rules for resuming a run.
 
-:class:`TrainConfig` is the one declaration of the training options. Every field is an
-:func:`option`: its name, type and default are the dataclass field's, and its
-:class:`Option` metadata holds the rest (help text, flag name if it differs, short flag,
-metavar, bounds or choices, whether the value is a path, and whether a resumed run may
-change it). From that one declaration:
+:class:`TrainConfig` is the one declaration of the training options. Every field is
+declared with :func:`rasterkit.options.option`: its name, type and default are the
+dataclass field's, its :class:`~rasterkit.options.Option` metadata holds the rest (help
+text, flag name if it differs, short flag, metavar, bounds or choices, whether the value
+is a path, and whether a resumed run may change it). From that one declaration:
 
 * ``motioncnn train`` generates its command-line options
   (:func:`rasterkit_cli.options.config_options`);
@@ -19,70 +19,26 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import typing
 from collections.abc import Mapping, Sequence
-from dataclasses import MISSING, dataclass
-from typing import Any, Literal
+from dataclasses import dataclass
+from typing import Any
+
+from rasterkit.options import declared_options, option
 
 __all__ = [
     "DEFAULT_STEPS",
     "FIXED_ON_RESUME",
-    "DeclaredOption",
-    "Option",
     "TrainConfig",
     "check_resume",
-    "declared_options",
     "merge_resume_options",
-    "option",
     "stores_of",
 ]
 
 #: The paper's schedule length: 60 epochs of 5,675 iterations (1/8 of WOMD, batch 48).
 DEFAULT_STEPS = 340_500
 
-#: The key of the :class:`Option` in a field's metadata.
-OPTION_KEY = "option"
-
 #: The values of ``loss_normalize`` (see :mod:`motioncnn_model.loss`).
 LOSS_NORMALIZE = ("none", "valid_steps")
-
-
-@dataclass(frozen=True)
-class Option:
-    """How a config field is offered and treated, beside its name, type and default.
-
-    Attributes:
-        help: the command-line help (also the field's documentation).
-        resumable: whether a resumed run may change the value (``False``: the option
-            defines what is trained, see :func:`check_resume`).
-        flag: the long flag without ``--`` if it is not the field name with ``-`` for
-            ``_`` (a boolean that defaults to ``True`` or ``None`` also gets
-            ``--no-FLAG``).
-        short: a short flag, e.g. ``"-o"``.
-        metavar: the value's name in the help.
-        choices: the allowed values (strings).
-        min, max: inclusive bounds of a number.
-        path: ``"file"`` or ``"dir"``: a local path, stored absolute; ``"store"``: store
-            paths or URLs, paths stored absolute (see :func:`stores_of`).
-    """
-
-    help: str
-    resumable: bool
-    flag: str | None = None
-    short: str | None = None
-    metavar: str | None = None
-    choices: tuple[str, ...] | None = None
-    min: float | None = None
-    max: float | None = None
-    path: Literal["file", "dir", "store"] | None = None
-
-
-def option(default: Any = MISSING, *, default_factory: Any = MISSING, **spec: Any) -> Any:
-    """A dataclass field declared as an option: ``default`` (or ``default_factory``;
-    neither: required) and the :class:`Option` arguments ``spec``."""
-    return dataclasses.field(
-        default=default, default_factory=default_factory, metadata={OPTION_KEY: Option(**spec)}
-    )
 
 
 @dataclass
@@ -203,71 +159,6 @@ class TrainConfig:
             raise ValueError("no training store given")
         if self.loss_normalize not in LOSS_NORMALIZE:
             raise ValueError("loss_normalize must be 'none' or 'valid_steps'")
-
-
-@dataclass(frozen=True)
-class DeclaredOption:
-    """One declared field, resolved: what a command-line generator needs.
-
-    ``value_type`` is ``str``, ``int``, ``float`` or ``bool`` (of the items, for a list);
-    ``multiple``: the field is a list; ``optional``: ``None`` is allowed; ``required``:
-    the field has no default (``default`` is then :data:`dataclasses.MISSING`).
-    """
-
-    name: str
-    value_type: type
-    multiple: bool
-    optional: bool
-    required: bool
-    default: Any
-    spec: Option
-
-
-def _resolve_type(hint: Any) -> tuple[type, bool, bool]:
-    """``(value type, multiple, optional)`` of a field's type hint."""
-    optional = False
-    args = typing.get_args(hint)
-    if type(None) in args:
-        optional = True
-        (hint,) = [a for a in args if a is not type(None)]
-    if typing.get_origin(hint) is list:
-        (item,) = typing.get_args(hint)
-        return item, True, optional
-    if hint not in (str, int, float, bool):
-        raise TypeError(f"option type {hint!r} is not supported")
-    return hint, False, optional
-
-
-def declared_options(cls: type = TrainConfig) -> tuple[DeclaredOption, ...]:
-    """The fields of the config dataclass ``cls``, in order, with their :class:`Option`.
-
-    Raises :class:`TypeError` for a field declared without :func:`option`.
-    """
-    hints = typing.get_type_hints(cls)
-    out = []
-    for f in dataclasses.fields(cls):
-        spec = f.metadata.get(OPTION_KEY)
-        if not isinstance(spec, Option):
-            raise TypeError(f"{cls.__name__}.{f.name} is not declared with option()")
-        value_type, multiple, optional = _resolve_type(hints[f.name])
-        if f.default is not MISSING:
-            default = f.default
-        elif f.default_factory is not MISSING:
-            default = f.default_factory()
-        else:
-            default = MISSING
-        out.append(
-            DeclaredOption(
-                name=f.name,
-                value_type=value_type,
-                multiple=multiple,
-                optional=optional,
-                required=default is MISSING,
-                default=default,
-                spec=spec,
-            )
-        )
-    return tuple(out)
 
 
 #: Options that must not change when a run is resumed (they define what is trained):

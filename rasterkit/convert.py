@@ -30,10 +30,9 @@ import logging
 import os
 import resource
 import time
-import typing
 from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import fsspec
@@ -41,6 +40,7 @@ import numpy as np
 
 from rasterkit.errors import CorruptRecordError, RasterkitError, RecordError, StoreError
 from rasterkit.executors import Executor, local_executor
+from rasterkit.options import DeclaredOption, declared_options, option
 from rasterkit.presets import RasterSpec
 from rasterkit.rasterize import Rasterizer
 from rasterkit.samples import SELECTIONS, scene_arrays, scene_samples
@@ -62,55 +62,48 @@ PROGRESS_EVERY = 8
 
 
 @dataclass(frozen=True)
-class OptionInfo:
-    """How one conversion option is described, beside its name, type and default (the
-    :class:`ConvertOptions` field): a help text, and its flag on ``rasterkit convert``
-    (None: not on the command line) with the values the command line offers."""
-
-    help: str
-    flag: str | None = None
-    choices: tuple[str, ...] | None = None
-
-
-def _option(
-    default: Any, help: str, flag: str | None = None, choices: Sequence[str] | None = None
-) -> Any:
-    """A :class:`ConvertOptions` field: its default, and its :class:`OptionInfo`."""
-    info = OptionInfo(help, flag, tuple(choices) if choices is not None else None)
-    return field(default=default, metadata={"option": info})
-
-
-@dataclass(frozen=True)
 class ConvertOptions:
     """Everything about a conversion except where its inputs and output are.
 
     ``spec`` says what the rasters look like; every other field is an option, declared
-    once here with its help text and command-line flag (:meth:`option_fields`), from
+    once here (:func:`~rasterkit.options.option`: help text, command-line flag), from
     which ``rasterkit convert`` makes its options and which the store records
     (:meth:`store_options`).
     """
 
     spec: RasterSpec
-    selection: str = _option(
-        "tracks_to_predict", "Which agents become samples.", "--select", SELECTIONS
+    selection: str = option(
+        "tracks_to_predict",
+        help="Which agents become samples.",
+        flag="select",
+        choices=SELECTIONS,
+        resumable=False,
     )
-    limit: int | None = _option(None, "Read at most N records of each shard.", "--limit")
-    version: str | None = _option(
+    limit: int | None = option(
+        None, help="Read at most N records of each shard.", min=1, resumable=False
+    )
+    version: str | None = option(
         None,
-        "WOMD version of the inputs [detected per record].",
-        "--womd-version",
-        ("1.0", "1.1", "1.2"),
+        help="WOMD version of the inputs [detected per record].",
+        flag="womd-version",
+        choices=("1.0", "1.1", "1.2"),
+        resumable=False,
     )
-    skip_bad_records: bool = _option(
+    skip_bad_records: bool = option(
         False,
-        "Skip (and count) records that fail to parse instead of failing their shard "
+        help="Skip (and count) records that fail to parse instead of failing their shard "
         "(broken framing always fails it).",
-        "--skip-bad-records",
+        resumable=False,
     )
-    raster_codec: str = _option(
-        DEFAULT_RASTER_CODEC, "Raster codec (see docs/store-format.md).", "--codec"
+    raster_codec: str = option(
+        DEFAULT_RASTER_CODEC,
+        help="Raster codec (see docs/store-format.md).",
+        flag="codec",
+        resumable=False,
     )
-    shard_samples: int = _option(DEFAULT_SHARD_SAMPLES, "Samples per raster shard file.")
+    shard_samples: int = option(
+        DEFAULT_SHARD_SAMPLES, help="Samples per raster shard file.", cli=False, resumable=False
+    )
 
     def __post_init__(self) -> None:
         if self.selection not in SELECTIONS:
@@ -119,20 +112,9 @@ class ConvertOptions:
             raise ValueError("limit must be >= 1")
 
     @classmethod
-    def option_fields(cls) -> list[tuple[str, Any, Any, OptionInfo]]:
-        """``(name, type, default, info)`` of every option (every field but ``spec``), in
-        order; the type is the field's annotation. Raises ``TypeError`` for a field
-        declared without :func:`_option`."""
-        hints = typing.get_type_hints(cls)
-        out = []
-        for f in fields(cls):
-            if f.name == "spec":
-                continue
-            info = f.metadata.get("option")
-            if not isinstance(info, OptionInfo):
-                raise TypeError(f"{cls.__name__}.{f.name} must be declared with _option(...)")
-            out.append((f.name, hints[f.name], f.default, info))
-        return out
+    def declared(cls) -> tuple[DeclaredOption, ...]:
+        """Every option (every field but ``spec``) with its declaration, in order."""
+        return declared_options(cls, exclude=("spec",))
 
     def store_options(self) -> dict[str, Any]:
         """The options recorded in the store (everything but the spec, stored apart)."""

@@ -25,15 +25,10 @@ from motioncnn_model.checkpoint import (  # noqa: E402
     rng_state,
     set_rng_state,
 )
-from motioncnn_model.config import (  # noqa: E402
-    FIXED_ON_RESUME,
-    TrainConfig,
-    check_resume,
-    declared_options,
-    option,
-)
+from motioncnn_model.config import FIXED_ON_RESUME, TrainConfig, check_resume  # noqa: E402
 from motioncnn_model.train import Trainer  # noqa: E402
 from rasterkit.executors import SINGLE_THREAD_ENV  # noqa: E402
+from rasterkit.options import declared_options, option  # noqa: E402
 from rasterkit_cli.motioncnn import main  # noqa: E402
 from rasterkit_cli.options import config_options, config_values  # noqa: E402
 

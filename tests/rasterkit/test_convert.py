@@ -297,7 +297,7 @@ def test_cli_layers_params_and_errors(shards, tmp_path):
 def test_cli_options_are_made_from_the_conversion_options(shards, tmp_path):
     """``convert``'s options come from ConvertOptions' fields: each flag sets its field,
     and the store records exactly what the same options give in Python."""
-    flags = {name: info.flag for name, _, _, info in ConvertOptions.option_fields()}
+    flags = {d.name: d.long_flag if d.spec.cli else None for d in ConvertOptions.declared()}
     assert flags == {
         "selection": "--select",
         "limit": "--limit",
@@ -339,8 +339,8 @@ def test_every_option_is_declared_with_its_description():
     class Extended(ConvertOptions):
         extra: int = 0  # a plain field: no help text, no flag
 
-    with pytest.raises(TypeError, match=r"Extended\.extra must be declared with _option"):
-        Extended.option_fields()
+    with pytest.raises(TypeError, match=r"Extended\.extra is not declared with option\(\)"):
+        Extended.declared()
 
 
 def test_shard_task_carries_the_options_as_plain_data():
