@@ -14,7 +14,9 @@ through :func:`register_layer` for in-process use.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import importlib
+import sys
 import typing
 from abc import ABC, abstractmethod
 from collections.abc import Mapping
@@ -113,9 +115,21 @@ def register_layer(cls: type[Layer], name: str | None = None) -> type[Layer]:
     return cls
 
 
+@functools.lru_cache(maxsize=8)
+def _entry_points(search_path: tuple[str, ...]) -> tuple[Any, ...]:
+    """The layer entry points installed on ``search_path`` (``sys.path``). Scanning the
+    installed distributions is costly compared with a shard task's set-up, and every
+    spec built from a dict resolves its layers, so the scan runs once per path."""
+    return tuple(entry_points(group=ENTRY_POINT_GROUP))
+
+
+def _installed_entry_points() -> tuple[Any, ...]:
+    return _entry_points(tuple(sys.path))
+
+
 def available_layers() -> dict[str, str]:
     """Installed layers: name -> ``module:Class`` (entry points and in-process ones)."""
-    found = {ep.name: ep.value for ep in entry_points(group=ENTRY_POINT_GROUP)}
+    found = {ep.name: ep.value for ep in _installed_entry_points()}
     for name, cls in _REGISTRY.items():
         found[name] = f"{cls.__module__}:{cls.__qualname__}"
     return dict(sorted(found.items()))
@@ -134,7 +148,7 @@ def load_layer_class(ref: str) -> type[Layer]:
         except (ImportError, AttributeError) as exc:
             raise LayerError(f"cannot load layer {ref!r}: {exc}") from exc
         return _check_layer_class(obj, ref)
-    matches = [ep for ep in entry_points(group=ENTRY_POINT_GROUP) if ep.name == ref]
+    matches = [ep for ep in _installed_entry_points() if ep.name == ref]
     if not matches:
         known = ", ".join(available_layers()) or "none"
         raise LayerError(
