@@ -1,4 +1,5 @@
-"""The ``rasterkit`` command: convert WOMD shards, list layers, inspect and show stores."""
+"""The ``rasterkit`` command: convert WOMD shards, list layers, inspect, verify and show
+stores."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ import json
 import logging
 import sys
 import tempfile
+import warnings
 from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
@@ -23,31 +25,23 @@ if TYPE_CHECKING:
     from rasterkit.convert import ConvertSummary, ShardResult
     from rasterkit.executors import Executor
     from rasterkit.presets import RasterSpec
+    from rasterkit.store import Store
 
 # One process per core: numerical thread pools would only busy-wait. This runs before
 # anything imports numpy.
 single_thread_environment()
 
-# The conversion options are declared once, in ConvertOptions; `convert`'s click
-# options are made from them (rasterkit_cli.options.config_options), so they are needed here.
+# The conversion options are declared once, in ConvertOptions and SpecOptions; `convert`'s
+# click options are made from them (rasterkit_cli.options.config_options), so they are
+# needed here.
 from rasterkit.convert import ConvertOptions  # noqa: E402
+from rasterkit.presets import ParamSyntaxError, SpecOptions  # noqa: E402
 
 
 @click.group(context_settings=CONTEXT)
 @click.version_option(package_name="rasterkit")
 def main() -> None:
     """Rasterize the Waymo Open Motion Dataset for MotionCNN into chunked zarr stores."""
-
-
-def _parse_params(values: tuple[str, ...]) -> dict[str, dict[str, str]]:
-    out: dict[str, dict[str, str]] = {}
-    for item in values:
-        key, sep, value = item.partition("=")
-        layer, dot, name = key.partition(".")
-        if not sep or not dot or not layer or not name:
-            raise click.BadParameter(f"{item!r}: expected LAYER.PARAM=VALUE", param_hint="--param")
-        out.setdefault(layer, {})[name] = value
-    return out
 
 
 class _Progress:
@@ -119,20 +113,7 @@ class _Progress:
     default=None,
     help="Run on the Dask cluster whose scheduler wrote this JSON file.",
 )
-@click.option("--preset", default="motioncnn", show_default=True, help="Raster preset.")
-@click.option(
-    "--layers",
-    default=None,
-    help="Comma-separated layers in output order: names (see `rasterkit layers`) or "
-    "module:Class paths. Default: the preset's.",
-)
-@click.option(
-    "--param",
-    "params",
-    multiple=True,
-    metavar="LAYER.PARAM=VALUE",
-    help="Override a layer parameter, e.g. roadmap.stop_sign_radius=2 (repeatable).",
-)
+@config_options(SpecOptions)
 @config_options(ConvertOptions, exclude=("spec",))
 @click.option("--overwrite", is_flag=True, help="Replace an existing store.")
 @click.option("--resume", is_flag=True, help="Continue an interrupted conversion.")
@@ -224,16 +205,12 @@ def _inputs_and_output(
 
 
 def _spec(preset: str, layers: str | None, params: tuple[str, ...]) -> RasterSpec:
-    """The raster spec of ``--preset``, ``--layers`` and ``--param``, its layers built once
-    here so that a bad layer or parameter fails now, not in a worker."""
-    from rasterkit.presets import get_preset
-
-    spec = get_preset(preset)
-    if layers or params:
-        names = [n.strip() for n in layers.split(",") if n.strip()] if layers else None
-        spec = spec.with_layers(names, _parse_params(params))
-    spec.build_layers()
-    return spec
+    """The raster spec of ``--preset``, ``--layers`` and ``--param`` (built and checked by
+    :meth:`rasterkit.presets.SpecOptions.spec`, which the ``motioncnn`` commands share)."""
+    try:
+        return SpecOptions(preset, layers, list(params)).spec()
+    except ParamSyntaxError as exc:
+        raise click.BadParameter(str(exc), param_hint="--param") from None
 
 
 def _dask_executor(
@@ -348,24 +325,58 @@ def presets() -> None:
             click.echo(f"    {ls.layer}: {params}" if params else f"    {ls.layer}")
 
 
+def _store_error(store_path: str, exc: BaseException) -> click.ClickException:
+    """One line for an error that opening or reading a store raised."""
+    if isinstance(exc, RasterkitError):
+        return click.ClickException(str(exc))
+    if isinstance(exc, FileNotFoundError):
+        return click.ClickException(f"{store_path}: no such store ({exc})")
+    return click.ClickException(f"{store_path}: cannot read the store: {type(exc).__name__}: {exc}")
+
+
+def _open_store(store_path: str) -> Store:
+    """The store at ``store_path``; its errors as one line, and the warning that it is
+    not finalized as a ``warning:`` line on stderr."""
+    from rasterkit.store import UnfinalizedStoreWarning, open_store
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", UnfinalizedStoreWarning)
+        try:
+            store = open_store(store_path)
+        except (RasterkitError, OSError) as exc:
+            raise _store_error(store_path, exc) from None
+    for w in caught:
+        if issubclass(w.category, UnfinalizedStoreWarning):
+            click.echo(f"warning: {w.message}", err=True)
+        else:
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+    return store
+
+
 @main.command(context_settings=CONTEXT)
 @click.argument("store_path")
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
 def info(store_path: str, as_json: bool) -> None:
     """Describe the store STORE_PATH: samples per agent type, spec, sources, size."""
-    from rasterkit.scene import AGENT_TYPE_NAMES
-    from rasterkit.store import open_store
-
+    store = _open_store(store_path)
     try:
-        store = open_store(store_path)
-    except (RasterkitError, FileNotFoundError) as exc:
-        raise click.ClickException(str(exc)) from None
+        report = _info_report(store, store_path)
+    except (RasterkitError, OSError) as exc:
+        raise _store_error(store_path, exc) from None
+    if as_json:
+        click.echo(json.dumps(report, indent=2, default=str))
+    else:
+        _print_info(report)
+
+
+def _info_report(store: Store, store_path: str) -> dict[str, Any]:
+    """What ``info`` prints, as JSON-able data (reads every part's small fields)."""
+    from rasterkit.scene import AGENT_TYPE_NAMES
+
     attrs = store.attrs
     n = len(store)
     types = Counter(store.sample_fields["agent_type"].tolist()) if n else Counter()
-    size = store.nbytes_on_disk()
-    files = store.n_files()
-    report = {
+    return {
         "store": store_path,
         "samples": n,
         "scenes": store.n_scenes,
@@ -376,30 +387,33 @@ def info(store_path: str, as_json: bool) -> None:
         "layers": attrs.get("raster", {}).get("layers"),
         "options": attrs.get("options"),
         "sources": attrs.get("sources", []),
-        "bytes_on_disk": size,
-        "files": files,
+        "bytes_on_disk": store.nbytes_on_disk(),
+        "files": store.n_files(),
         "format_version": attrs.get("format_version"),
         "rasterkit_version": attrs.get("rasterkit_version"),
         "finalized": attrs.get("finalized"),
     }
-    if as_json:
-        click.echo(json.dumps(report, indent=2, default=str))
-        return
+
+
+def _print_info(report: dict[str, Any]) -> None:
+    """``info``'s text output."""
+    n = report["samples"]
     click.echo(
-        f"store       {store_path}  (format {report['format_version']}, "
+        f"store       {report['store']}  (format {report['format_version']}, "
         f"rasterkit {report['rasterkit_version']})"
     )
     state = "finalized " + str(report["finalized"]) if report["finalized"] else "NOT finalized"
     click.echo(f"state       {state}")
-    click.echo(f"samples     {n} from {store.n_scenes} scenes")
+    click.echo(f"samples     {n} from {report['scenes']} scenes")
     click.echo("by type     " + ", ".join(f"{k}: {v}" for k, v in report["agent_types"].items()))
-    c, h, w = store.raster_shape
+    c, h, w = report["raster_shape"]
     click.echo(f"raster      {c} x {h} x {w} uint8, preset {report['preset']}")
     for layer in report["layers"] or []:
         params = ", ".join(f"{k}={v}" for k, v in layer.get("params", {}).items())
         click.echo(f"  layer     {layer['name']} ({len(layer['channels'])} ch): {params}")
     opts = report["options"] or {}
     click.echo(f"selection   {opts.get('selection')}, limit {opts.get('limit')}")
+    size, files = report["bytes_on_disk"], report["files"]
     per = size / n if n else 0
     click.echo(f"on disk     {size / 1e6:.2f} MB in {files} files ({per / 1e3:.1f} KB/sample)")
     click.echo(f"sources     {len(report['sources'])}")
@@ -418,21 +432,74 @@ def info(store_path: str, as_json: bool) -> None:
 @click.option("-o", "--out", type=click.Path(dir_okay=False), required=True, help="PNG file.")
 def show(store_path: str, index: int, out: str) -> None:
     """Draw sample INDEX of STORE_PATH: a colour composite with the future and every channel."""
-    from rasterkit.store import open_store
     from rasterkit.viz import sample_figure, save_png
 
+    store = _open_store(store_path)
     try:
-        store = open_store(store_path)
         sample = store[index]
     except IndexError:
         msg = f"index {index} out of range (store has {len(store)} samples)"
         raise click.ClickException(msg) from None
-    except (RasterkitError, FileNotFoundError) as exc:
-        raise click.ClickException(str(exc)) from None
+    except (RasterkitError, OSError) as exc:
+        raise _store_error(store_path, exc) from None
     figure = sample_figure(sample, store.channel_names, store.raster_spec)
     Path(out).parent.mkdir(parents=True, exist_ok=True)
     save_png(out, figure)
     click.echo(f"wrote {out}")
+
+
+class _BytesProgress:
+    """A tqdm bar of bytes on a terminal (shown once a check takes over a second),
+    nothing otherwise or when ``quiet``."""
+
+    def __init__(self, quiet: bool) -> None:
+        self.enabled = sys.stderr.isatty() and not quiet
+        self.bar: Any = None
+        self.done = 0
+
+    def update(self, done: int, total: int) -> None:
+        if not self.enabled:
+            return
+        if self.bar is None:
+            from tqdm import tqdm
+
+            self.bar = tqdm(
+                total=total, unit="B", unit_scale=True, delay=1.0, file=sys.stderr, desc="verify"
+            )
+        self.bar.update(done - self.done)
+        self.done = done
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+@main.command(context_settings=CONTEXT)
+@click.argument("store_path")
+@click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
+@click.option("--quiet", "-q", is_flag=True, help="No progress bar.")
+@click.pass_context
+def verify(ctx: click.Context, store_path: str, as_json: bool, quiet: bool) -> None:
+    """Check every file of the store STORE_PATH: present, of the recorded size and crc32c.
+
+    Prints a line per problem, then a summary; exits 1 if the store is damaged. Parts
+    written before checksums were recorded are checked for presence and decodability.
+    """
+    from rasterkit.store import verify_store
+
+    progress = _BytesProgress(quiet or as_json)
+    try:
+        report = verify_store(store_path, progress=progress.update)
+    except (RasterkitError, OSError) as exc:
+        raise _store_error(store_path, exc) from None
+    finally:
+        progress.close()
+    if as_json:
+        click.echo(json.dumps(report.to_dict(), indent=2))
+    else:
+        for line in report.lines():
+            click.echo(line)
+    ctx.exit(0 if report.ok else 1)
 
 
 if __name__ == "__main__":

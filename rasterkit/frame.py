@@ -95,6 +95,18 @@ class AgentFrame:
                 yaw = float(np.arctan2(vy, vx))
         return cls(geometry=geometry, agent_index=agent_index, center=center, yaw=yaw)
 
+    def moved(self, shift: np.ndarray | tuple[float, float], turn: float) -> AgentFrame:
+        """This frame with its origin moved by ``shift`` (metres, in this frame's axes)
+        and its axes turned by ``turn`` radians (counter-clockwise): the frame of an
+        augmented sample, whose raster and targets are drawn from it as from any frame."""
+        offset = np.asarray(shift, np.float64) @ self.rotation.T  # agent axes -> world
+        return AgentFrame(
+            geometry=self.geometry,
+            agent_index=self.agent_index,
+            center=self.center + offset,
+            yaw=float(self.yaw + turn),
+        )
+
     @cached_property
     def rotation(self) -> np.ndarray:
         """R(-yaw) as a (2, 2) matrix acting on row vectors: ``local = (p - c) @ rotation``."""
@@ -133,9 +145,17 @@ class AgentFrame:
         """World (..., 2) -> int32 fixed-point pixels for OpenCV's ``shift=subpixel_bits``.
 
         Truncates towards zero, as the reference renderer's ``astype(int)`` does.
-        Pass float64 arrays to avoid a conversion on every call.
+        Pass float64 arrays to avoid a conversion on every call. Points more than
+        about 2**31 / 2**subpixel_bits pixels from the origin do not fit in int32:
+        the built-in layers check with :meth:`to_fixed_float` first and clip
+        (:mod:`rasterkit.layers.clip`).
         """
-        return _apply_affine(xy, self.fixed_affine).astype(np.int32)
+        return self.to_fixed_float(xy).astype(np.int32)
+
+    def to_fixed_float(self, xy: np.ndarray) -> np.ndarray:
+        """World (..., 2) -> fixed-point pixels as float64, not yet truncated: exactly
+        ``2**subpixel_bits`` times :meth:`to_pixels`, and what :meth:`to_fixed` truncates."""
+        return _apply_affine(xy, self.fixed_affine)
 
     def pixel_bounds(self, margin_px: float = 1.0) -> tuple[float, float, float, float]:
         """(xmin, ymin, xmax, ymax) of the image in pixels, with a margin."""

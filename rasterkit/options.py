@@ -17,7 +17,7 @@ from collections.abc import Collection
 from dataclasses import MISSING, dataclass
 from typing import Any, Literal
 
-__all__ = ["DeclaredOption", "Option", "declared_options", "option"]
+__all__ = ["DeclaredOption", "Option", "declared_options", "option", "option_like"]
 
 #: The key of the :class:`Option` in a field's metadata.
 OPTION_KEY = "option"
@@ -62,6 +62,18 @@ def option(default: Any = MISSING, *, default_factory: Any = MISSING, **spec: An
         spec["choices"] = tuple(spec["choices"])
     return dataclasses.field(
         default=default, default_factory=default_factory, metadata={OPTION_KEY: Option(**spec)}
+    )
+
+
+def option_like(cls: type, name: str, **changes: Any) -> Any:
+    """A dataclass field declared as field ``name`` of ``cls`` is: the same default and
+    :class:`Option`, with ``changes`` to the Option (e.g. ``resumable``). For a class
+    that offers another class's option (the training options offer the conversion's),
+    so that the option stays declared once."""
+    (f,) = [f for f in dataclasses.fields(cls) if f.name == name]
+    spec = dataclasses.replace(f.metadata[OPTION_KEY], **changes)
+    return dataclasses.field(
+        default=f.default, default_factory=f.default_factory, metadata={OPTION_KEY: spec}
     )
 
 

@@ -3,7 +3,9 @@
 A :class:`RasterSpec` is everything that decides what a raster looks like: the
 geometry and the ordered layers with their parameters. Its dict form is stored in
 every store's attributes, so a store can be checked and reproduced; layer names of
-older stores are read as today's (:meth:`LayerSpec.from_dict`).
+older stores are read as today's (:meth:`LayerSpec.from_dict`). :class:`SpecOptions`
+is a spec as the command line names it (``--preset``, ``--layers``, ``--param``),
+declared once for every command that rasterizes.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from rasterkit.errors import LayerError
 from rasterkit.frame import Geometry
 from rasterkit.layers.base import Layer, build_layer
 from rasterkit.layers.roadmap import ReferenceRoadmapLayer, RoadmapLayer
+from rasterkit.options import option
 
 #: Layers that older stores record under another name: (name, parameter, value) as
 #: stored -> today's layer name. The stored parameters are dropped with it (the
@@ -142,3 +145,58 @@ def get_preset(name: str) -> RasterSpec:
         return PRESETS[name]
     except KeyError:
         raise LayerError(f"unknown preset {name!r} (presets: {', '.join(PRESETS)})") from None
+
+
+class ParamSyntaxError(ValueError):
+    """A ``--param`` value that is not ``LAYER.PARAM=VALUE``."""
+
+
+def parse_layer_params(values: Sequence[str]) -> dict[str, dict[str, str]]:
+    """``["roadmap.stop_sign_radius=2", ...]`` -> ``{"roadmap": {"stop_sign_radius": "2"}}``
+    (values stay strings; the layer converts them). Raises :class:`ParamSyntaxError`."""
+    out: dict[str, dict[str, str]] = {}
+    for item in values:
+        key, sep, value = item.partition("=")
+        layer, dot, name = key.partition(".")
+        if not sep or not dot or not layer or not name:
+            raise ParamSyntaxError(f"{item!r}: expected LAYER.PARAM=VALUE")
+        out.setdefault(layer, {})[name] = value
+    return out
+
+
+@dataclass(frozen=True)
+class SpecOptions:
+    """A raster spec as the command line names it: a preset, its layers replaced or
+    reordered, their parameters overridden. Declared once here (with
+    :func:`~rasterkit.options.option`): ``rasterkit convert`` makes its ``--preset``,
+    ``--layers`` and ``--param`` from it, and so do the ``motioncnn`` commands that
+    rasterize TFRecord shards themselves."""
+
+    preset: str = option(DEFAULT_PRESET, help="Raster preset.", resumable=False)
+    layers: str | None = option(
+        None,
+        help="Comma-separated layers in output order: names (see `rasterkit layers`) or "
+        "module:Class paths. Default: the preset's.",
+        resumable=False,
+    )
+    # (RUF009: option() returns a dataclasses.field; a list default is a factory.)
+    params: list[str] = option(  # noqa: RUF009
+        default_factory=list,
+        help="Override a layer parameter, e.g. roadmap.stop_sign_radius=2 (repeatable).",
+        flag="param",
+        metavar="LAYER.PARAM=VALUE",
+        resumable=False,
+    )
+
+    def spec(self) -> RasterSpec:
+        """The :class:`RasterSpec`, its layers built once here so that a bad layer or
+        parameter fails now (:class:`~rasterkit.errors.LayerError`,
+        :class:`ParamSyntaxError`), not in a worker."""
+        spec = get_preset(self.preset)
+        if self.layers or self.params:
+            names = (
+                [n.strip() for n in self.layers.split(",") if n.strip()] if self.layers else None
+            )
+            spec = spec.with_layers(names, parse_layer_params(self.params))
+        spec.build_layers()
+        return spec

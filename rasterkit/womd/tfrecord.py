@@ -1,4 +1,5 @@
-"""TFRecord framing: resolve inputs, stream records, count them, write shards.
+"""TFRecord framing: resolve inputs, stream records, count them, index and read them at
+random (:func:`record_offsets`, :func:`read_record_at`), write shards.
 
 A TFRecord file is a sequence of records, each framed as::
 
@@ -180,31 +181,51 @@ def _read_exact(f: IO[bytes], n: int) -> bytes:
     return b"".join(parts)
 
 
+def _read_frame(f: IO[bytes], name: str, index: int, check_crc: bool) -> bytes | None:
+    """The payload of the record that starts at ``f``'s position, or None at the end of
+    the file; raises :class:`CorruptRecordError` (naming ``name`` and ``index``) on a
+    truncated record or a bad CRC."""
+    header = _read_exact(f, 12)
+    if not header:
+        return None
+    if len(header) < 12:
+        raise CorruptRecordError(
+            f"truncated record header ({len(header)} of 12 bytes)", name, index
+        )
+    length, length_crc = _HEADER.unpack(header)
+    if check_crc and masked_crc32c(header[:8]) != length_crc:
+        raise CorruptRecordError("bad length CRC (corrupt record header)", name, index)
+    payload = _read_exact(f, length)
+    if len(payload) < length:
+        raise CorruptRecordError(
+            f"truncated record payload ({len(payload)} of {length} bytes)", name, index
+        )
+    footer = _read_exact(f, 4)
+    if len(footer) < 4:
+        raise CorruptRecordError("truncated record (payload CRC missing)", name, index)
+    if check_crc and masked_crc32c(payload) != _FOOTER.unpack(footer)[0]:
+        raise CorruptRecordError("bad payload CRC (corrupt record data)", name, index)
+    return payload
+
+
 def _read_frames(f: IO[bytes], name: str, check_crc: bool) -> Iterator[tuple[int, bytes]]:
     index = 0
-    while True:
-        header = _read_exact(f, 12)
-        if not header:
-            return
-        if len(header) < 12:
-            raise CorruptRecordError(
-                f"truncated record header ({len(header)} of 12 bytes)", name, index
-            )
-        length, length_crc = _HEADER.unpack(header)
-        if check_crc and masked_crc32c(header[:8]) != length_crc:
-            raise CorruptRecordError("bad length CRC (corrupt record header)", name, index)
-        payload = _read_exact(f, length)
-        if len(payload) < length:
-            raise CorruptRecordError(
-                f"truncated record payload ({len(payload)} of {length} bytes)", name, index
-            )
-        footer = _read_exact(f, 4)
-        if len(footer) < 4:
-            raise CorruptRecordError("truncated record (payload CRC missing)", name, index)
-        if check_crc and masked_crc32c(payload) != _FOOTER.unpack(footer)[0]:
-            raise CorruptRecordError("bad payload CRC (corrupt record data)", name, index)
+    while (payload := _read_frame(f, name, index, check_crc)) is not None:
         yield index, payload
         index += 1
+
+
+def read_record_at(
+    f: IO[bytes], offset: int, name: str, index: int, *, check_crc: bool = True
+) -> bytes:
+    """The payload of record ``index`` of an open shard, which starts at byte ``offset``
+    (from :func:`record_offsets`): one seek and one read, CRCs checked. Raises
+    :class:`~rasterkit.errors.CorruptRecordError` naming ``name`` and ``index``."""
+    f.seek(offset)
+    payload = _read_frame(f, name, index, check_crc)
+    if payload is None:
+        raise CorruptRecordError(f"no record at byte {offset} (end of file)", name, index)
+    return payload
 
 
 def iter_records(
@@ -240,12 +261,26 @@ def count_records(source: str | os.PathLike[str], *, check_crc: bool = False) ->
     name = os.fspath(source)
     if check_crc:
         return sum(1 for _ in iter_records(name, check_crc=True))
+    return len(record_offsets(name)) - 1
+
+
+def record_offsets(source: str | os.PathLike[str]) -> list[int]:
+    """The byte offset where each record of one shard starts, then the file size: record
+    ``i`` spans ``offsets[i]:offsets[i + 1]`` (``len(offsets) - 1`` records).
+
+    The cheap pass over the framing that random access needs: reads each 12-byte
+    header (checking its length CRC) and seeks over the payload; payloads are neither
+    read nor parsed. A truncated shard or a bad header raises
+    :class:`~rasterkit.errors.CorruptRecordError` naming the record.
+    """
+    name = os.fspath(source)
     with open_source(name) as f:
         size = f.seek(0, os.SEEK_END)
         f.seek(0)
+        offsets = [0]
         offset = 0
-        index = 0
         while offset < size:
+            index = len(offsets) - 1
             header = _read_exact(f, 12)
             if len(header) < 12:
                 raise CorruptRecordError(
@@ -261,8 +296,8 @@ def count_records(source: str | os.PathLike[str], *, check_crc: bool = False) ->
                 )
             f.seek(end)
             offset = end
-            index += 1
-        return index
+            offsets.append(end)
+        return offsets
 
 
 def frame_record(payload: bytes | bytearray | memoryview) -> bytes:
