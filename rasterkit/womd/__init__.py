@@ -7,6 +7,11 @@ the feature table (:mod:`~rasterkit.womd.features`), parsing into the format-neu
 reference reader (:mod:`~rasterkit.womd.tf_reader`, needs ``rasterkit[tf]``) and a
 synthetic shard writer (:mod:`~rasterkit.womd.synthetic`, with the scenarios it writes
 made by :mod:`~rasterkit.womd.synthetic_scene` and :mod:`~rasterkit.womd.synthetic_map`).
+WOMD's Scenario-proto shards are read too: the Scenario schema
+(:mod:`~rasterkit.womd.scenario_pb`), parsing into the same Scene
+(:mod:`~rasterkit.womd.scenario`), format detection and one parser for both formats
+(:mod:`~rasterkit.womd.formats`), synthetic Scenario shards
+(:mod:`~rasterkit.womd.synthetic_scenario`).
 """
 
 from __future__ import annotations
@@ -18,6 +23,7 @@ from rasterkit.womd.features import (
     feature_names,
     feature_specs,
 )
+from rasterkit.womd.formats import UnknownFormatError, detect_format, parse_record
 from rasterkit.womd.parse import (
     FeatureError,
     FeatureKindError,
@@ -29,6 +35,15 @@ from rasterkit.womd.parse import (
     parse_scene,
     scene_from_features,
 )
+from rasterkit.womd.scenario import (
+    FieldLengthError,
+    FieldValueError,
+    MissingFieldError,
+    NotAScenarioError,
+    ScenarioConversion,
+    ScenarioFieldError,
+    parse_scenario,
+)
 from rasterkit.womd.synthetic import (
     corrupt_shard,
     encode_example,
@@ -36,6 +51,12 @@ from rasterkit.womd.synthetic import (
     make_features,
     write_example_dataset,
     write_shard,
+)
+from rasterkit.womd.synthetic_scenario import (
+    converted_features,
+    encode_scenario,
+    make_scenario,
+    write_scenario_shard,
 )
 from rasterkit.womd.tf_reader import (
     iter_tf_records,
@@ -61,14 +82,24 @@ __all__ = [
     "FeatureLengthError",
     "FeatureSpec",
     "FeatureValueError",
+    "FieldLengthError",
+    "FieldValueError",
     "MissingFeatureError",
+    "MissingFieldError",
     "NoInputError",
+    "NotAScenarioError",
     "NotAnExampleError",
+    "ScenarioConversion",
+    "ScenarioFieldError",
     "TFRecordWriter",
+    "UnknownFormatError",
+    "converted_features",
     "corrupt_shard",
     "count_records",
+    "detect_format",
     "detect_version",
     "encode_example",
+    "encode_scenario",
     "feature_names",
     "feature_specs",
     "iter_inputs",
@@ -76,8 +107,11 @@ __all__ = [
     "iter_tf_records",
     "make_example",
     "make_features",
+    "make_scenario",
     "masked_crc32c",
     "parse_example",
+    "parse_record",
+    "parse_scenario",
     "parse_scene",
     "resolve_inputs",
     "scene_from_features",
@@ -86,5 +120,6 @@ __all__ = [
     "tf_parse_scene",
     "write_example_dataset",
     "write_records",
+    "write_scenario_shard",
     "write_shard",
 ]
