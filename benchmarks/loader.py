@@ -6,7 +6,8 @@ Rows (all measured in the same run, round-robin, on the same samples):
   (``raster`` (H, W, C) and the targets), loaded with ``np.load`` in one process and
   stacked into (48, C, H, W) uint8 batches; also with uncompressed ``np.savez``.
 * ``store[i]``: the rasterkit store read one sample at a time (its fast shard path).
-* ``BatchLoader`` with 0, 1 and 2 worker processes for each transport: ``compressed``
+* ``BatchLoader`` over the store with 0, 1 and 2 worker processes for each transport:
+  ``compressed``
   (workers read compressed chunks, the main process decodes them with threads; the
   default), ``packed`` (workers decode and bit-pack 0/255 channels) and ``raw`` (workers
   hand over full uint8 batches). Batches are delivered as uint8 CPU tensors, targets
@@ -14,15 +15,23 @@ Rows (all measured in the same run, round-robin, on the same samples):
   buffers that are then copied to the device); one row shows fresh buffers instead. For
   ``packed`` the CPU rows include unpacking on the CPU; on a GPU that runs on the device,
   so the rows "packed, to main process" show what the host side delivers then.
+* ``BatchLoader`` over the *TFRecord shard* the store was converted from
+  (:class:`~motioncnn_model.shard_dataset.ShardDataset`: the workers rasterize every
+  batch with the conversion's code), in the scene-grouped order of training
+  (``--shuffle-window``, default 4), with 0, 1, 2... workers (``--shard-workers``) and
+  the ``raw`` and ``packed`` transports: the rate per worker is the figure that counts.
+  The index pass (framing + parsing, no rasterizing) is timed apart, cold and cached.
 
-The store: the real WOMD record converted in ``--select all`` mode (73 samples),
-replicated ``--copies`` times into one temporary shard; synthetic shards where the
-record is absent (or with ``--synthetic``). Files are in the page cache after the warm-up
+The store: the real WOMD record converted in ``--select all`` mode (73 samples; or
+``--select tracks_to_predict``: 8), replicated ``--copies`` times into one temporary
+shard, default preset; synthetic shards where the record is absent (or with
+``--synthetic``). Files are in the page cache after the warm-up
 pass, for every method alike. Rates are wall-clock samples/s: best and median of
 ``--rounds`` rounds, each running every row once; the machine may be shared, so compare
 rows of one run. Usage::
 
-    python benchmarks/loader.py [--copies 12] [--rounds 5] [--batches 16]
+    python benchmarks/loader.py [--copies 12] [--rounds 5] [--batches 16] [--select all]
+        [--shard-workers 0 1 2] [--no-npz]
 """
 
 from __future__ import annotations
@@ -40,9 +49,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from motioncnn_model.dataset import MotionDataset
+from motioncnn_model.dataset import MotionDataset, SampleDataset
 from motioncnn_model.loader import BatchLoader
 from motioncnn_model.sampler import EpochBatchSampler
+from motioncnn_model.shard_dataset import ShardDataset
 from rasterkit.convert import ConvertOptions, convert
 from rasterkit.presets import get_preset
 from rasterkit.store import open_store
@@ -52,21 +62,39 @@ DEFAULT_REAL = Path(__file__).resolve().parents[2] / "shared/womd/motion_data_on
 BATCH = 48
 
 
-def make_store(tmp: Path, args: argparse.Namespace) -> tuple[str, str]:
-    """Convert the benchmark store; returns (path, description)."""
+def make_store(tmp: Path, args: argparse.Namespace) -> tuple[str, list[str], ConvertOptions, str]:
+    """Write the benchmark shard(s) and convert them; returns (store path, shards,
+    options, description)."""
     out = str(tmp / "bench.zarr")
-    options = ConvertOptions(spec=get_preset("motioncnn"), selection="all")
+    options = ConvertOptions(spec=get_preset("motioncnn"), selection=args.select)
     if args.real.is_file() and not args.synthetic:
         records = [payload for _, payload in iter_records(str(args.real))]
         shard = tmp / "real.tfrecord"
         write_records(str(shard), records * args.copies)
-        convert([str(shard)], out, options, workers=1)
-        what = f"real WOMD record, --select all, x{args.copies}"
+        shards = [str(shard)]
+        what = f"real WOMD record, --select {args.select}, x{args.copies}"
     else:
         shards = write_example_dataset(tmp / "src", n_shards=2, scenarios_per_shard=args.scenarios)
-        convert(shards, out, options, workers=1)
-        what = f"synthetic WOMD shards (2 x {args.scenarios} scenarios), --select all"
-    return out, what
+        what = f"synthetic WOMD shards (2 x {args.scenarios} scenarios), --select {args.select}"
+    convert(shards, out, options, workers=1)
+    return out, shards, options, what
+
+
+def open_shard_dataset(shards: list[str], options: ConvertOptions, tmp: Path) -> ShardDataset:
+    """The shard dataset, its index made in a fresh cache and then read from it (both
+    timed on stderr)."""
+    cache = tmp / "index-cache"
+    t0 = time.perf_counter()
+    ShardDataset.open(shards, options, cache_dir=cache)
+    t1 = time.perf_counter()
+    ds = ShardDataset.open(shards, options, cache_dir=cache)
+    t2 = time.perf_counter()
+    records = sum(ix.records for ix in ds.shards.indexes)
+    sys.stderr.write(
+        f"index of {records} records, {len(ds)} samples: {1e3 * (t1 - t0) / records:.2f} ms "
+        f"a record cold (framing + parsing), {1e3 * (t2 - t1):.0f} ms in all from the cache\n"
+    )
+    return ds
 
 
 def write_npz(store_path: str, directory: Path, compressed: bool) -> list[str]:
@@ -138,10 +166,16 @@ def store_runner(store_path: str, batches: int) -> Callable[[int], int]:
 
 
 def loader_runner(
-    store_path: str, batches: int, transport: str, workers: int, reuse: bool = True
+    ds: SampleDataset,
+    batches: int,
+    transport: str,
+    workers: int,
+    reuse: bool = True,
+    window: int = 4,
 ) -> tuple[Callable[[int], int], BatchLoader]:
-    ds = MotionDataset(store_path)
-    sampler = EpochBatchSampler(len(ds), BATCH, seed=0)
+    """Batches as training gets them (its sampler: random for stores, scene-grouped
+    with ``window`` for shards)."""
+    sampler = EpochBatchSampler(len(ds), BATCH, seed=0, groups=ds.sample_groups(), window=window)
     loader = BatchLoader(
         ds,
         sampler,
@@ -170,12 +204,11 @@ def loader_runner(
 
 
 def payload_runner(
-    store_path: str, batches: int, workers: int
+    ds: SampleDataset, batches: int, workers: int, window: int = 4
 ) -> tuple[Callable[[int], int], BatchLoader]:
     """Packed batches as they reach the main process (on a GPU the unpacking then runs
     on the device, so this is the host-side cost of the packed transport)."""
-    ds = MotionDataset(store_path)
-    sampler = EpochBatchSampler(len(ds), BATCH, seed=0)
+    sampler = EpochBatchSampler(len(ds), BATCH, seed=0, groups=ds.sample_groups(), window=window)
     loader = BatchLoader(ds, sampler, device="cpu", num_workers=workers, transport="packed")
     per_epoch = sampler.batches_per_epoch()
 
@@ -183,9 +216,12 @@ def payload_runner(
         count, epoch = 0, seed * 1000
         while count < batches * BATCH:
             sampler.set_epoch(epoch)
-            for n, payload in enumerate(loader._loader):
-                count += len(payload["index"])
-                if count >= batches * BATCH or n + 1 == per_epoch:
+            n = 0
+            for payloads in loader._loader:  # one work item: a window of batches
+                for payload in payloads:
+                    count += len(payload["index"])
+                    n += 1
+                if count >= batches * BATCH or n >= per_epoch:
                     break
             epoch += 1
         return count
@@ -203,38 +239,58 @@ def main() -> None:
     p.add_argument("--rounds", type=int, default=5)
     p.add_argument("--workers", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--transports", nargs="+", default=["compressed", "packed", "raw"])
+    p.add_argument("--select", default="all", choices=["all", "tracks_to_predict"])
+    p.add_argument("--shard-workers", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--shard-transports", nargs="+", default=["raw", "packed"])
+    p.add_argument("--shuffle-window", type=int, default=4, help="shard order: batches/window")
+    p.add_argument("--no-npz", action="store_true", help="leave out the npz rows")
     args = p.parse_args()
 
     tmp = Path(tempfile.mkdtemp(prefix="motioncnn-loader-bench-"))
     loaders: list[BatchLoader] = []
     try:
         t0 = time.perf_counter()
-        store_path, what = make_store(tmp, args)
+        store_path, shards, options, what = make_store(tmp, args)
         n = len(open_store(store_path))
-        npz_c = write_npz(store_path, tmp / "npz", compressed=True)
-        npz_u = write_npz(store_path, tmp / "npz-raw", compressed=False)
         size = open_store(store_path).nbytes_on_disk() / n
-        size_c = sum(os.path.getsize(f) for f in npz_c) / n
-        size_u = sum(os.path.getsize(f) for f in npz_u) / n
+        rows: list[tuple[str, str, Callable[[int], int]]] = []
+        if not args.no_npz:
+            npz_c = write_npz(store_path, tmp / "npz", compressed=True)
+            npz_u = write_npz(store_path, tmp / "npz-raw", compressed=False)
+            size_c = sum(os.path.getsize(f) for f in npz_c) / n
+            size_u = sum(os.path.getsize(f) for f in npz_u) / n
+            rows += [
+                ("npz per sample (savez_compressed)", "1 proc", npz_runner(npz_c, args.batches)),
+                ("npz per sample (savez)", "1 proc", npz_runner(npz_u, args.batches)),
+            ]
+        shard_ds = open_shard_dataset(shards, options, tmp)
         sys.stderr.write(f"prepared {n} samples in {time.perf_counter() - t0:.1f} s\n")
-
-        rows: list[tuple[str, str, Callable[[int], int]]] = [
-            ("npz per sample (savez_compressed)", "1 proc", npz_runner(npz_c, args.batches)),
-            ("npz per sample (savez)", "1 proc", npz_runner(npz_u, args.batches)),
-            ("store[i], one at a time", "1 proc", store_runner(store_path, args.batches)),
-        ]
+        rows.append(("store[i], one at a time", "1 proc", store_runner(store_path, args.batches)))
+        store_ds = MotionDataset(store_path)
         for transport in args.transports:
             for w in args.workers:
-                run, loader = loader_runner(store_path, args.batches, transport, w)
+                run, loader = loader_runner(store_ds, args.batches, transport, w)
                 loaders.append(loader)
                 rows.append((f"BatchLoader {transport}", f"{w} workers", run))
+        for transport in args.shard_transports:
+            for w in args.shard_workers:
+                run, loader = loader_runner(
+                    shard_ds, args.batches, transport, w, window=args.shuffle_window
+                )
+                loaders.append(loader)
+                rows.append((f"shards (rasterized), {transport}", f"{w} workers", run))
         if "packed" in args.transports:
             for w in [w for w in args.workers if w > 0]:
-                run, loader = payload_runner(store_path, args.batches, w)
+                run, loader = payload_runner(store_ds, args.batches, w)
                 loaders.append(loader)
                 rows.append(("packed, to main process (GPU unpacks)", f"{w} workers", run))
+        if "packed" in args.shard_transports:
+            for w in [w for w in args.shard_workers if w > 0]:
+                run, loader = payload_runner(shard_ds, args.batches, w, args.shuffle_window)
+                loaders.append(loader)
+                rows.append(("shards packed, to main (GPU unpacks)", f"{w} workers", run))
         if "compressed" in args.transports:
-            run, loader = loader_runner(store_path, args.batches, "compressed", 0, reuse=False)
+            run, loader = loader_runner(store_ds, args.batches, "compressed", 0, reuse=False)
             loaders.append(loader)
             rows.append(("BatchLoader compressed, fresh buffers", "0 workers", run))
         for _, _, run in rows:  # warm-up: page cache, worker start, caches
@@ -247,9 +303,11 @@ def main() -> None:
                 rates[k].append(count / (time.perf_counter() - t))
 
         cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+        sizes = f"store {size / 1e3:.1f} KB"
+        if not args.no_npz:
+            sizes += f", npz compressed {size_c / 1e3:.1f} KB, npz {size_u / 1e3:.0f} KB"
         lines = [
-            f"store: {what}: {n} samples; bytes/sample: store {size / 1e3:.1f} KB, "
-            f"npz compressed {size_c / 1e3:.1f} KB, npz {size_u / 1e3:.0f} KB",
+            f"store: {what}: {n} samples; bytes/sample: {sizes}",
             f"{args.rounds} rounds x {args.batches} random batches of {BATCH}, uint8 "
             f"(C, H, W) + targets, {cpus} CPUs; samples/s (wall clock)",
             "",

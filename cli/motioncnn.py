@@ -1,4 +1,5 @@
-"""The ``motioncnn`` command: train MotionCNN on rasterkit stores and predict with it.
+"""The ``motioncnn`` command: train MotionCNN on rasterkit stores (or on TFRecord shards
+rasterized in the loader) and predict with it.
 
 The group :func:`main` holds ``train`` and ``predict`` (here) and ``evaluate``,
 ``submit`` and ``visualize`` (one module each: ``motioncnn_evaluate``,
@@ -23,6 +24,7 @@ import click
 from motioncnn_model.config import TrainConfig, merge_resume_options
 from rasterkit_cli.common import CONTEXT
 from rasterkit_cli.motioncnn_evaluate import evaluate_command
+from rasterkit_cli.motioncnn_inputs import convert_options, shard_options
 from rasterkit_cli.motioncnn_submit import submit_command
 from rasterkit_cli.motioncnn_visualize import visualize_command
 from rasterkit_cli.options import (
@@ -103,6 +105,12 @@ def _train_config(ctx: click.Context, values: dict[str, Any], resume: bool) -> T
 def train(ctx: click.Context, resume: bool, ddp: bool, **options: Any) -> None:
     """Train MotionCNN on --train stores, validating on --val stores.
 
+    --train and --val also take TFRecord shards (paths, globs, directories, URLs): their
+    samples are then rasterized in the loader with the conversion's --preset, --layers,
+    --param and --select (indexed once, cached in ~/.cache/rasterkit or
+    $RASTERKIT_CACHE_DIR), and --aug-rotate/--aug-shift can redraw them from moved agent
+    frames.
+
     Defaults are the paper's: xception71, batch 48, AdamW lr 1e-3 wd 1e-2, cosine warm
     restarts (T_0 11350 iterations, eta_min 1e-5) stepped per iteration. Writes
     config.json, metrics.jsonl, last.pt (and best.pt with --val) to --out. With
@@ -135,7 +143,9 @@ def train(ctx: click.Context, resume: bool, ddp: bool, **options: Any) -> None:
 
 
 @main.command(context_settings=CONTEXT)
-@click.option("--store", "stores", multiple=True, required=True, help="Store (repeatable).")
+@click.option("--store", "stores", multiple=True, required=True,
+              help="Store, or TFRecord shards (paths, globs, directories, URLs; "
+                   "repeatable).")  # fmt: skip
 @click.option("--checkpoint", required=True, type=click.Path(exists=True, dir_okay=False),
               help="A training checkpoint (last.pt, or best.pt of a run with --val).")  # fmt: skip
 @out_option("Output .npz.")
@@ -143,7 +153,10 @@ def train(ctx: click.Context, resume: bool, ddp: bool, **options: Any) -> None:
 @workers_option(2)
 @device_option()
 @click.option("--amp/--no-amp", default=None, help="bf16 autocast [on for CUDA].")
+@shard_options
+@click.pass_context
 def predict(
+    ctx: click.Context,
     stores: tuple[str, ...],
     checkpoint: str,
     out: Path,
@@ -151,12 +164,16 @@ def predict(
     workers: int,
     device: str,
     amp: bool | None,
+    **read_options: Any,
 ) -> None:
     """Predict every sample of --store with --checkpoint; write arrays to --out (.npz).
 
     Keys: confidences (N, K) softmax, trajectories (N, K, 80, 2) agent frame,
     trajectories_world (N, K, 80, 2), object_id, scenario_id, agent_type, current_xy,
     yaw, index. Load with numpy.load(OUT).
+
+    From TFRecord shards the samples are rasterized as the checkpoint's run drew them
+    (its --preset, --layers, --param unless given here) and selected with --select.
     """
     from motioncnn_model.checkpoint import load_model
     from motioncnn_model.loader import resolve_device
@@ -174,6 +191,7 @@ def predict(
             num_workers=workers,
             amp=amp,
             transpose_hw=bool(config.get("transpose_hw", False)),
+            shard_options=convert_options(ctx, read_options, stores, config),
         )
         save_predictions(preds, out)
     except _expected_errors() as exc:

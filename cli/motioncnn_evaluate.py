@@ -1,18 +1,23 @@
-"""The ``motioncnn evaluate`` command: the WOMD motion metrics of predictions on a store."""
+"""The ``motioncnn evaluate`` command: the WOMD motion metrics of predictions on a store
+(or on the TFRecord shards it would be converted from)."""
 
 from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Any
 
 import click
 
 from motioncnn_model.evaluate import PredictionMismatchError, evaluate, report_table, save_report
 from rasterkit_cli.common import CONTEXT
 from rasterkit_cli.motioncnn_inputs import (
+    convert_options,
+    load_checkpoint_model,
     load_predictions,
     open_store,
     predictions_option,
+    shard_options,
     store_option,
 )
 from rasterkit_cli.options import device_option, out_option
@@ -38,23 +43,34 @@ __all__ = ["evaluate_command"]
     show_default=True,
     help="Scenarios per metrics batch (bounds memory; the result does not depend on it).",
 )
+@shard_options
+@click.pass_context
 def evaluate_command(
-    store_path: str,
+    ctx: click.Context,
+    store_path: tuple[str, ...],
     predictions_path: Path | None,
     checkpoint: Path | None,
     device: str,
     out: Path | None,
     batch_scenarios: int,
+    **read_options: Any,
 ) -> None:
     """Compute the WOMD motion metrics (minADE, minFDE, miss rate, overlap rate, mAP,
     soft mAP per type and horizon, plus averages) of predictions on a store, print them
     as a table and optionally save them as JSON.
 
     Predictions are matched to the store's samples by (scenario_id, object_id); every
-    sample must have exactly one prediction.
+    sample must have exactly one prediction. --store may name the TFRecord shards
+    instead (read with --select etc.; with --checkpoint drawn with its run's spec unless
+    --preset/--layers/--param say otherwise).
     """
-    store = open_store(store_path)
-    preds = load_predictions(store, predictions_path, checkpoint, device)
+    if (predictions_path is None) == (checkpoint is None):
+        raise click.UsageError("give exactly one of --predictions and --checkpoint")
+    loaded = load_checkpoint_model(checkpoint, device)
+    store = open_store(
+        store_path, convert_options(ctx, read_options, store_path, loaded and loaded[1])
+    )
+    preds = load_predictions(store, predictions_path, loaded)
     try:
         results = evaluate(store, preds, batch_scenarios=batch_scenarios)
     except PredictionMismatchError as exc:
@@ -62,7 +78,7 @@ def evaluate_command(
     click.echo(report_table(results))
     if out is not None:
         info = {
-            "store": str(store_path),
+            "store": ", ".join(store_path),
             "predictions": os.fspath(predictions_path or checkpoint),
             "num_predictions": len(preds),
             "num_modes": preds.num_modes,

@@ -1,33 +1,111 @@
-"""The inputs of the ``motioncnn evaluate``, ``submit`` and ``visualize`` commands.
+"""The inputs of the ``motioncnn`` commands that read samples and predictions.
 
-Each works on a converted store and the predictions made on it: ``--store`` and
-``--predictions`` (the ``.npz`` that ``motioncnn predict`` writes, or any model's
-predictions with the same keys) are declared here once, with the functions that open
-them; :func:`load_predictions` is also where ``evaluate --checkpoint`` predicts first.
+Each works on a converted store or on TFRecord shards rasterized on the fly, and (for
+``evaluate``, ``submit``, ``visualize``) on the predictions made on them: ``--store``
+(one store, or shards: paths, globs, directories, fsspec URLs; repeatable for shards),
+the conversion's options for shards (:func:`shard_options`: ``--preset``, ``--layers``,
+``--param``, ``--select``, ``--limit``, ``--womd-version``, ``--skip-bad-records``,
+declared once in :class:`~rasterkit.presets.SpecOptions` and
+:class:`~rasterkit.convert.ConvertOptions`) and ``--predictions`` (the ``.npz`` that
+``motioncnn predict`` writes, or any model's predictions with the same keys) are declared
+here once, with the functions that open them; :func:`load_predictions` is also where
+``evaluate --checkpoint`` predicts first.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
 import click
 
+from motioncnn_model.config import TrainConfig
 from motioncnn_model.evaluate import Predictions
+from rasterkit.convert import ConvertOptions
+from rasterkit.options import declared_options
+from rasterkit.presets import SpecOptions
+from rasterkit_cli.options import config_options, given_on_command_line
 
-__all__ = ["load_predictions", "open_store", "predictions_option", "store_option"]
+__all__ = [
+    "SPEC_FIELDS",
+    "convert_options",
+    "load_checkpoint_model",
+    "load_predictions",
+    "open_store",
+    "predictions_option",
+    "shard_options",
+    "store_option",
+]
 
 F = TypeVar("F", bound=Callable[..., Any])
 
-#: ``--store``, passed as ``store_path``.
+#: The options that make the raster spec (a checkpoint's run recorded them).
+SPEC_FIELDS = ("preset", "layers", "params")
+
+#: ``--store``, passed as ``store_path`` (a tuple: one store, or TFRecord shards).
 store_option: Callable[[F], F] = click.option(
     "--store",
     "store_path",
     required=True,
+    multiple=True,
     metavar="STORE",
-    help="Converted rasterkit store (path or URL) the predictions were made on.",
+    help="Converted rasterkit store (path or URL) the predictions were made on, or the "
+    "TFRecord shards themselves (paths, globs, directories, URLs; repeatable).",
 )
+
+
+#: The options of reading TFRecord shards, as the training options offer them.
+READ_FIELDS = (*SPEC_FIELDS, "selection", "limit", "version", "skip_bad_records")
+
+#: The conversion's options for TFRecord shard input (``--preset``, ``--layers``,
+#: ``--param``, ``--select``, ``--limit``, ``--womd-version``, ``--skip-bad-records``), as
+#: :class:`~motioncnn_model.config.TrainConfig` offers them (declared once, in
+#: :class:`~rasterkit.presets.SpecOptions` and :class:`~rasterkit.convert.ConvertOptions`).
+shard_options: Callable[[F], F] = config_options(TrainConfig, only=READ_FIELDS)
+
+
+def convert_options(
+    ctx: click.Context,
+    values: Mapping[str, Any],
+    paths: Sequence[str],
+    trained: Mapping[str, Any] | None = None,
+) -> ConvertOptions | None:
+    """The conversion options of :func:`shard_options`' values for reading ``paths``;
+    None where they are stores (which carry their own spec: giving these options then
+    is a usage error). The spec options not given on the command line are taken from
+    ``trained`` (a checkpoint's run options) where it has them, so that shards are drawn
+    as the model was trained."""
+    from rasterkit.errors import LayerError
+    from rasterkit.presets import ParamSyntaxError
+    from rasterkit.shard_samples import is_store
+
+    given = given_on_command_line(ctx, READ_FIELDS)
+    if all(is_store(p) for p in paths):
+        if given:
+            flags = {d.name: d.long_flag for d in declared_options(TrainConfig)}
+            raise click.UsageError(
+                f"{', '.join(flags[k] for k in READ_FIELDS if k in given)} apply to TFRecord "
+                "shard input; a store carries the spec and selection it was converted with"
+            )
+        return None
+    spec = {k: values[k] for k in SPEC_FIELDS}
+    for k in SPEC_FIELDS:
+        if trained is not None and k not in given and trained.get(k) is not None:
+            spec[k] = trained[k]
+    try:
+        raster_spec = SpecOptions(spec["preset"], spec["layers"], list(spec["params"])).spec()
+    except ParamSyntaxError as exc:
+        raise click.BadParameter(str(exc), param_hint="--param") from None
+    except LayerError as exc:
+        raise click.ClickException(str(exc)) from None
+    return ConvertOptions(
+        spec=raster_spec,
+        selection=values["selection"],
+        limit=values["limit"],
+        version=values["version"],
+        skip_bad_records=values["skip_bad_records"],
+    )
 
 
 def predictions_option(required: bool = True) -> Callable[[F], F]:
@@ -43,33 +121,45 @@ def predictions_option(required: bool = True) -> Callable[[F], F]:
     )
 
 
-def open_store(path: str) -> Any:
-    """The store at ``path`` (a click error if it does not open)."""
-    from rasterkit.store import open_store as open_rasterkit_store
+def open_store(paths: tuple[str, ...], options: ConvertOptions | None = None) -> Any:
+    """The store at ``paths`` (exactly one), or the samples of the TFRecord shards they
+    name, read with ``options`` (:func:`rasterkit.shard_samples.open_samples`): what
+    reads like a store. A click error if they do not open."""
+    from rasterkit.shard_samples import open_samples
 
     try:
-        return open_rasterkit_store(path)
+        samples = open_samples(list(paths), options)
     except Exception as exc:
-        raise click.ClickException(f"cannot open store {path}: {exc}") from exc
+        raise click.ClickException(f"cannot open {', '.join(paths)}: {exc}") from exc
+    if hasattr(samples, "summary_lines"):
+        for line in samples.summary_lines():
+            click.echo(line, err=True)
+    return samples
 
 
-def load_predictions(
-    store: Any,
-    predictions_path: Path | None,
-    checkpoint: Path | None = None,
-    device: str = "auto",
-) -> Predictions:
-    """The predictions to work on: read from ``--predictions``, or made by running
-    ``--checkpoint`` on ``store`` (the one place where the source is chosen)."""
-    if (predictions_path is None) == (checkpoint is None):
+def load_checkpoint_model(checkpoint: Path | None, device: str = "auto") -> Any:
+    """``(model, run options, device)`` of ``--checkpoint`` (None without one): loaded
+    once, so that its options can say how to read shards before it predicts on them."""
+    if checkpoint is None:
+        return None
+    from motioncnn_model.checkpoint import load_model
+    from motioncnn_model.loader import resolve_device
+
+    dev = resolve_device(device)
+    model, config = load_model(checkpoint, dev)
+    return model, config, dev
+
+
+def load_predictions(store: Any, predictions_path: Path | None, loaded: Any = None) -> Predictions:
+    """The predictions to work on: read from ``--predictions``, or made by running the
+    checkpoint model ``loaded`` (:func:`load_checkpoint_model`) on ``store`` (the one
+    place where the source is chosen)."""
+    if (predictions_path is None) == (loaded is None):
         raise click.UsageError("give exactly one of --predictions and --checkpoint")
-    if checkpoint is not None:
-        from motioncnn_model.checkpoint import load_model
-        from motioncnn_model.loader import resolve_device
+    if loaded is not None:
         from motioncnn_model.predict import predict
 
-        dev = resolve_device(device)
-        model, config = load_model(checkpoint, dev)
+        model, config, dev = loaded
         raw = predict(model, store, device=dev, transpose_hw=bool(config.get("transpose_hw")))
         return Predictions.load(raw)
     try:

@@ -3,15 +3,18 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import click
 
 from motioncnn_model.evaluate import PredictionMismatchError
 from rasterkit_cli.common import CONTEXT
 from rasterkit_cli.motioncnn_inputs import (
+    convert_options,
     load_predictions,
     open_store,
     predictions_option,
+    shard_options,
     store_option,
 )
 from rasterkit_cli.options import out_option
@@ -79,8 +82,11 @@ def _split_authors(value: str) -> list[str]:
     is_flag=True,
     help="Do not require a prediction for every store sample (and none beyond them).",
 )
+@shard_options
+@click.pass_context
 def submit_command(
-    store_path: str,
+    ctx: click.Context,
+    store_path: tuple[str, ...],
     predictions_path: Path,
     out: Path,
     account_name: str,
@@ -94,6 +100,7 @@ def submit_command(
     shards: int,
     name: str,
     allow_partial: bool,
+    **read_options: Any,
 ) -> None:
     """Write a Waymo motion-prediction challenge submission: serialized
     MotionChallengeSubmission file(s) and the .tar.gz to upload.
@@ -105,7 +112,7 @@ def submit_command(
     from motioncnn_model.evaluate import plan_evaluation
     from motioncnn_model.submission import build_submission, write_submission
 
-    store = open_store(store_path)
+    store = open_store(store_path, convert_options(ctx, read_options, store_path))
     preds = load_predictions(store, predictions_path)
     if not allow_partial:
         try:

@@ -3,14 +3,17 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import click
 
 from rasterkit_cli.common import CONTEXT
 from rasterkit_cli.motioncnn_inputs import (
+    convert_options,
     load_predictions,
     open_store,
     predictions_option,
+    shard_options,
     store_option,
 )
 from rasterkit_cli.options import out_option
@@ -49,20 +52,24 @@ __all__ = ["visualize_command"]
     is_flag=True,
     help="Do not draw the ground-truth future.",
 )
+@shard_options
+@click.pass_context
 def visualize_command(
-    store_path: str,
+    ctx: click.Context,
+    store_path: tuple[str, ...],
     predictions_path: Path,
     indices: tuple[int, ...],
     out: Path,
     columns: int | None,
     scale: int,
     no_ground_truth: bool,
+    **read_options: Any,
 ) -> None:
     """Draw samples' rasters with their predicted modes (coloured by mode, confidences in
     the legend) and the ground truth, to a PNG."""
     from motioncnn_model.visualize import render_predictions
 
-    store = open_store(store_path)
+    store = open_store(store_path, convert_options(ctx, read_options, store_path))
     preds = load_predictions(store, predictions_path)
     try:
         path = render_predictions(

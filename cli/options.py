@@ -87,13 +87,19 @@ def batch_size_option(default: int) -> Callable[[F], F]:
 
 
 def config_options(
-    cls: type, *, required: Collection[str] = (), exclude: Collection[str] = ()
+    cls: type,
+    *,
+    required: Collection[str] = (),
+    exclude: Collection[str] = (),
+    only: Collection[str] | None = None,
 ) -> Callable[[F], F]:
-    """Decorate a command with one option per declared field of ``cls`` (but those in
-    ``exclude`` and those declared ``cli=False``), in field order; the fields named in
-    ``required`` must be given on the command line (other fields without a default are
-    left for the command to check, see :func:`missing_required`)."""
-    decorators = [_click_option(d, d.name in required) for d in _on_command_line(cls, exclude)]
+    """Decorate a command with one option per declared field of ``cls`` (only those in
+    ``only`` if given, but never those in ``exclude`` or declared ``cli=False``), in
+    field order; the fields named in ``required`` must be given on the command line
+    (other fields without a default are left for the command to check, see
+    :func:`missing_required`)."""
+    fields = [d for d in _on_command_line(cls, exclude) if only is None or d.name in only]
+    decorators = [_click_option(d, d.name in required) for d in fields]
 
     def decorate(f: F) -> F:
         for deco in reversed(decorators):

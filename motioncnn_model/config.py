@@ -12,7 +12,12 @@ is a path, and whether a resumed run may change it). From that one declaration:
 * a resumed run is checked by :func:`check_resume` against :data:`FIXED_ON_RESUME`, the
   fields declared ``resumable=False``.
 
-Adding an option is one new field here (and the code that uses it).
+Adding an option is one new field here (and the code that uses it). The options of
+TFRecord shard input (``--preset``, ``--layers``, ``--param``, ``--select``, ``--limit``,
+``--womd-version``, ``--skip-bad-records``) are the conversion's, offered here with
+:func:`~rasterkit.options.option_like` (declared once, in
+:class:`~rasterkit.presets.SpecOptions` and :class:`~rasterkit.convert.ConvertOptions`);
+:meth:`TrainConfig.convert_options` turns them into the conversion's options.
 """
 
 from __future__ import annotations
@@ -23,11 +28,15 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from rasterkit.options import declared_options, option
+from rasterkit.convert import ConvertOptions
+from rasterkit.options import declared_options, option, option_like
+from rasterkit.presets import SpecOptions
 
 __all__ = [
     "DEFAULT_STEPS",
+    "DEFAULT_WINDOW",
     "FIXED_ON_RESUME",
+    "SHARD_OPTIONS",
     "TrainConfig",
     "check_resume",
     "merge_resume_options",
@@ -39,6 +48,9 @@ DEFAULT_STEPS = 340_500
 
 #: The values of ``loss_normalize`` (see :mod:`motioncnn_model.loss`).
 LOSS_NORMALIZE = ("none", "valid_steps")
+_SHARDS = "Shard input: "
+#: Global batches per shuffle window of shard input (:mod:`motioncnn_model.sampler`).
+DEFAULT_WINDOW = 4
 
 
 @dataclass
@@ -54,15 +66,34 @@ class TrainConfig:
 
     # (RUF009: option() returns a dataclasses.field; a list default is a factory.)
     train: list[str] = option(  # noqa: RUF009
-        help="Training store (repeatable).", path="store", metavar="STORE", resumable=False
+        help="Training store, or TFRecord shards: paths, globs, directories, URLs (repeatable).",
+        path="store",
+        metavar="STORE",
+        resumable=False,
     )
     out: str = option(help="Run directory.", short="-o", path="dir", resumable=True)
     val: list[str] = option(  # noqa: RUF009
         default_factory=list,
-        help="Validation store (repeatable).",
+        help="Validation store, or TFRecord shards (repeatable).",
         path="store",
         metavar="STORE",
         resumable=True,
+    )
+    # -- TFRecord shard input: the conversion's options (stores carry their own)
+    preset: str = option_like(SpecOptions, "preset", help_prefix=_SHARDS)
+    layers: str | None = option_like(SpecOptions, "layers", help_prefix=_SHARDS)
+    params: list[str] = option_like(SpecOptions, "params", help_prefix=_SHARDS)  # noqa: RUF009
+    selection: str = option_like(ConvertOptions, "selection", help_prefix=_SHARDS)
+    limit: int | None = option_like(ConvertOptions, "limit", help_prefix=_SHARDS)
+    version: str | None = option_like(ConvertOptions, "version", help_prefix=_SHARDS)
+    skip_bad_records: bool = option_like(ConvertOptions, "skip_bad_records", help_prefix=_SHARDS)
+    shuffle_window: int = option(
+        DEFAULT_WINDOW,
+        help=_SHARDS + "global batches per shuffle window: scenes are shuffled, then their "
+        "samples within windows of N batches (see docs/model.md).",
+        metavar="N",
+        min=1,
+        resumable=False,
     )
     backbone: str = option("xception71", help="timm model name.", resumable=False)
     pretrained: bool = option(
@@ -135,6 +166,20 @@ class TrainConfig:
     mirror_p: float = option(
         0.0, help="Mirror augmentation probability.", min=0, max=1, resumable=False
     )
+    aug_rotate: float = option(
+        0.0,
+        help=_SHARDS + "turn each sample's agent frame by up to DEG degrees either way.",
+        metavar="DEG",
+        min=0,
+        resumable=False,
+    )
+    aug_shift: float = option(
+        0.0,
+        help=_SHARDS + "shift each target's position by up to M metres along each axis.",
+        metavar="M",
+        min=0,
+        resumable=False,
+    )
     grad_clip: float | None = option(None, help="Clip the gradient norm.", resumable=False)
     tensorboard: bool = option(True, help="Write TensorBoard events.", resumable=True)
     progress: bool | None = option(
@@ -160,6 +205,40 @@ class TrainConfig:
         if self.loss_normalize not in LOSS_NORMALIZE:
             raise ValueError("loss_normalize must be 'none' or 'valid_steps'")
 
+    def convert_options(self) -> ConvertOptions:
+        """The conversion's options of shard input: how shards become samples (raises
+        for a bad preset, layer or parameter)."""
+        spec = SpecOptions(self.preset, self.layers, list(self.params)).spec()
+        return ConvertOptions(
+            spec=spec,
+            selection=self.selection,
+            limit=self.limit,
+            version=self.version,
+            skip_bad_records=self.skip_bad_records,
+        )
+
+    def shard_options_given(self) -> list[str]:
+        """The flags of the :data:`SHARD_OPTIONS` set to other than their defaults
+        (an error with store input, which carries its own spec and selection)."""
+        defaults = {d.name: d for d in declared_options(TrainConfig)}
+        return [
+            defaults[k].long_flag for k in SHARD_OPTIONS if getattr(self, k) != defaults[k].default
+        ]
+
+
+#: The options of TFRecord shard input (ignored by, and refused with, store input).
+SHARD_OPTIONS: tuple[str, ...] = (
+    "preset",
+    "layers",
+    "params",
+    "selection",
+    "limit",
+    "version",
+    "skip_bad_records",
+    "shuffle_window",
+    "aug_rotate",
+    "aug_shift",
+)
 
 #: Options that must not change when a run is resumed (they define what is trained):
 #: the fields declared ``resumable=False``.

@@ -1,13 +1,23 @@
-"""The dataset: samples of one or several rasterkit stores, by global index.
+"""The datasets: samples by global index, from stores or from TFRecord shards.
+
+:class:`SampleDataset`
+    The one interface the trainer, :func:`~motioncnn_model.predict.predict` and
+    :class:`~motioncnn_model.loader.BatchLoader` use, whatever the samples come from:
+    ``len``, ``ds[i]`` (``raster`` (C, H, W) ``torch.uint8``, never converted to float
+    on the CPU, ``future_xy`` (80, 2) float32 in the agent frame, ``future_valid`` (80,)
+    bool, ``index``: the global index), :attr:`~SampleDataset.fields` (targets and
+    :data:`META_FIELDS` of every sample), :attr:`~SampleDataset.rasters` (what loader
+    workers read rasters with), the raster shape, channels and spec,
+    :meth:`~SampleDataset.provenance` and :meth:`~SampleDataset.sample_groups`, and the
+    deterministic subsets :meth:`~SampleDataset.subset`, :meth:`~SampleDataset.subsample`
+    and :meth:`~SampleDataset.split` (``by="scenario"`` keeps a scenario's samples on one
+    side). A subclass says where samples come from; everything else is shared here.
 
 :class:`MotionDataset`
-    Random access over one or several stores (concatenated in the order given).
-    ``ds[i]`` returns ``raster`` (C, H, W) ``torch.uint8`` (never converted to float on
-    the CPU), ``future_xy`` (80, 2) float32 (agent frame, metres), ``future_valid``
-    (80,) bool and ``index`` (the sample's global index over the concatenated stores).
-    :meth:`~MotionDataset.subset`, :meth:`~MotionDataset.subsample` and
-    :meth:`~MotionDataset.split` make deterministic (seeded) subsets; ``split`` can keep
-    all samples of a scenario on the same side (``by="scenario"``).
+    Samples of one or several rasterkit stores, concatenated in the order given.
+    (:class:`~motioncnn_model.shard_dataset.ShardDataset` is the other kind: TFRecord
+    shards rasterized in the loader; :func:`motioncnn_model.inputs.open_dataset` opens
+    either from paths.)
 
 :class:`StoreRasters`
     The rasters of the concatenated stores by global index, decoded
@@ -26,9 +36,10 @@ from __future__ import annotations
 import itertools
 import os
 import pickle
+from abc import ABC, abstractmethod
 from collections.abc import Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from typing import Any, Literal
+from typing import Any, Literal, Protocol
 
 import numpy as np
 import torch
@@ -36,7 +47,14 @@ from torch.utils.data import Dataset
 
 from rasterkit.store import CompressedRasters, Store, open_store
 
-__all__ = ["META_FIELDS", "MotionDataset", "StoreRasters", "as_stores"]
+__all__ = [
+    "META_FIELDS",
+    "MotionDataset",
+    "RasterSource",
+    "SampleDataset",
+    "StoreRasters",
+    "as_stores",
+]
 
 StoreLike = str | os.PathLike[str] | Store
 #: Per-sample metadata kept by the dataset (besides the targets).
@@ -49,6 +67,30 @@ def as_stores(stores: StoreLike | Sequence[StoreLike]) -> list[Store]:
     if isinstance(stores, (str, os.PathLike, Store)):
         stores = [stores]
     return [s if isinstance(s, Store) else open_store(s) for s in stores]
+
+
+class RasterSource(Protocol):
+    """What a loader's workers read rasters with (:attr:`SampleDataset.rasters`):
+    picklable, cheap to send, opening its files lazily in each process."""
+
+    shape: tuple[int, int, int]
+
+    def read(self, gidx: np.ndarray, out: np.ndarray, epoch: int = 0) -> dict | None:
+        """The rasters of global indices ``gidx`` into ``out`` (B, C, H, W) uint8. A
+        source that rasterizes can move the agent frames per ``epoch``
+        (:meth:`augmented`); it then returns the targets seen from them (the
+        :data:`rasterkit.shard_samples.FRAME_FIELDS`, by row), else None."""
+
+    def augmented(self, augment: Any) -> RasterSource:
+        """This source drawing from frames moved by ``augment`` (a
+        :class:`~motioncnn_model.augment.FrameAugment`); ValueError where the rasters
+        are stored and cannot be drawn again."""
+
+    def compressed_supported(self) -> bool:
+        """Whether rasters can travel as compressed chunks (:class:`StoreRasters`)."""
+
+    def auto_transport(self, num_workers: int) -> str:
+        """The transport a loader with ``num_workers`` workers uses by default."""
 
 
 class StoreRasters:
@@ -66,11 +108,19 @@ class StoreRasters:
         k = np.searchsorted(self.offsets, gidx, side="right") - 1
         return k, gidx - self.offsets[k]
 
-    def read(self, gidx: np.ndarray, out: np.ndarray) -> None:
-        """Decode the rasters of ``gidx`` into ``out`` (B, C, H, W) uint8."""
+    def read(self, gidx: np.ndarray, out: np.ndarray, epoch: int = 0) -> None:
+        """Decode the rasters of ``gidx`` into ``out`` (B, C, H, W) uint8 (``epoch``
+        changes nothing: stored rasters are what they are)."""
         ks, local = self.locate(gidx)
         for n, (k, j) in enumerate(zip(ks.tolist(), local.tolist())):
             self.stores[k].get_raster(j, out[n])
+
+    def augmented(self, augment: Any) -> StoreRasters:
+        """Stored rasters cannot be drawn from moved frames: always a ValueError."""
+        raise ValueError(
+            "rotation and shift augmentation (--aug-rotate, --aug-shift) redraw the raster "
+            "from a moved agent frame: they need TFRecord shard input, not stores"
+        )
 
     # -- compressed chunks
 
@@ -83,6 +133,13 @@ class StoreRasters:
         """Whether the rasters can travel as compressed chunks: every store is local
         and hands them out (remote stores are better read where they are decoded)."""
         return all(c is not None for c in self._chunks())
+
+    def auto_transport(self, num_workers: int) -> str:
+        """Compressed chunks where the stores hand them out, else packed batches from
+        workers (raw without workers)."""
+        if self.compressed_supported():
+            return "compressed"
+        return "packed" if num_workers else "raw"
 
     def fetch_compressed(self, gidx: np.ndarray) -> dict[str, Any]:
         """The compressed chunks of ``gidx``, not decoded: ``store`` (store number of
@@ -134,94 +191,68 @@ class StoreRasters:
             f.result()
 
 
-class MotionDataset(Dataset):
-    """Samples of one or several rasterkit stores, concatenated (see the module doc).
+class SampleDataset(Dataset, ABC):
+    """Samples by position, over a fixed list of global indices (see the module doc).
 
-    Args:
-        stores: store paths/URLs or opened :class:`~rasterkit.store.Store` objects.
-        indices: global indices (over the concatenated stores) this dataset exposes, in
-            order; default all.
-
-    Targets and metadata (``future_xy``, ``future_valid`` and :data:`META_FIELDS`,
-    about 0.7 KB per sample) are read once per store on first use and shared by
-    subsets; rasters are read on demand.
+    A subclass sets :attr:`indices` (the global indices it exposes, in order),
+    :attr:`total` (the number of global indices) and :attr:`rasters`, and implements
+    :attr:`raster_shape`, :attr:`channel_names`, :attr:`raster_spec`, :attr:`fields`,
+    :meth:`provenance`, :meth:`sample_groups` and :meth:`_with_indices`.
     """
 
-    def __init__(
-        self,
-        stores: StoreLike | Sequence[StoreLike],
-        indices: Sequence[int] | np.ndarray | None = None,
-        *,
-        _fields: dict[str, np.ndarray] | None = None,
-    ) -> None:
-        self.stores = as_stores(stores)
-        if not self.stores:
-            raise ValueError("at least one store is needed")
-        shapes = {s.raster_shape for s in self.stores}
-        if len(shapes) != 1:
-            raise ValueError(f"stores have different raster shapes: {sorted(shapes)}")
-        names = {tuple(s.channel_names) for s in self.stores}
-        if len(names) != 1:
-            raise ValueError("stores have different raster channels; they cannot be mixed")
-        sizes = [len(s) for s in self.stores]
-        self.offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
-        self.total = int(self.offsets[-1])
-        if indices is None:
-            self.indices = np.arange(self.total, dtype=np.int64)
-        else:
-            idx = np.asarray(indices, dtype=np.int64).reshape(-1)
-            if idx.size and (idx.min() < 0 or idx.max() >= self.total):
-                raise IndexError(f"indices out of range for {self.total} samples")
-            self.indices = idx
-        self._fields = _fields
-        #: The rasters of every sample by global index (what a loader's workers read).
-        self.rasters = StoreRasters(self.stores, self.offsets, self.raster_shape)
+    indices: np.ndarray
+    total: int
+    #: The rasters of every sample by global index (what a loader's workers read).
+    rasters: RasterSource
 
-    # -- description
+    # -- what a subclass says
 
     @property
+    @abstractmethod
     def raster_shape(self) -> tuple[int, int, int]:
         """(C, H, W) of every raster."""
-        return self.stores[0].raster_shape
 
     @property
+    @abstractmethod
     def channel_names(self) -> list[str]:
         """Raster channel names."""
-        return self.stores[0].channel_names
+
+    @property
+    @abstractmethod
+    def raster_spec(self) -> dict[str, Any]:
+        """The raster spec dict (geometry, layers, channel names) the rasters follow."""
+
+    @property
+    @abstractmethod
+    def fields(self) -> dict[str, np.ndarray]:
+        """Targets (``future_xy``, ``future_valid``) and :data:`META_FIELDS` of *all*
+        samples, by global index."""
+
+    @abstractmethod
+    def provenance(self) -> list[dict[str, Any]]:
+        """Where the samples come from and how they were made (for run configs): per
+        source ``url``, ``n_samples`` and ``attrs`` (a store's root attributes)."""
+
+    @abstractmethod
+    def sample_groups(self) -> np.ndarray | None:
+        """The scene of each position where reading samples of a scene together is
+        cheaper (a sampler then keeps them together), else None."""
+
+    @abstractmethod
+    def _with_indices(self, indices: np.ndarray) -> SampleDataset:
+        """The same samples, exposing ``indices`` (global) instead."""
+
+    def _check_indices(self, indices: Sequence[int] | np.ndarray | None) -> np.ndarray:
+        """``indices`` (default all ``total``) as int64, checked in range."""
+        if indices is None:
+            return np.arange(self.total, dtype=np.int64)
+        idx = np.asarray(indices, dtype=np.int64).reshape(-1)
+        if idx.size and (idx.min() < 0 or idx.max() >= self.total):
+            raise IndexError(f"indices out of range for {self.total} samples")
+        return idx
 
     def __len__(self) -> int:
         return int(self.indices.shape[0])
-
-    def __repr__(self) -> str:
-        return f"<MotionDataset {len(self)} of {self.total} samples in {len(self.stores)} stores>"
-
-    def provenance(self) -> list[dict[str, Any]]:
-        """Per store: url, number of samples and the store's root attributes (what it
-        was converted from and how), for run configs."""
-        out = []
-        for s in self.stores:
-            attrs = s.attrs
-            attrs.pop("schema", None)
-            out.append({"url": s.url, "n_samples": len(s), "attrs": attrs})
-        return out
-
-    # -- fields
-
-    @property
-    def fields(self) -> dict[str, np.ndarray]:
-        """Targets and :data:`META_FIELDS` of *all* samples, by global index."""
-        if self._fields is None:
-            parts: dict[str, list[np.ndarray]] = {k: [] for k in (*_TARGET_FIELDS, *META_FIELDS)}
-            for s in self.stores:
-                # A pickled copy has no caches, so the store's own cache of every small
-                # field is not kept alive beside ours.
-                fresh = pickle.loads(pickle.dumps(s))
-                sf = fresh.sample_fields
-                for k in parts:
-                    parts[k].append(sf[k])
-                del fresh, sf
-            self._fields = {k: np.concatenate(v) for k, v in parts.items()}
-        return self._fields
 
     def metadata(
         self, positions: Sequence[int] | np.ndarray | None = None
@@ -238,8 +269,8 @@ class MotionDataset(Dataset):
     def read_batch(
         self, positions: Sequence[int] | np.ndarray, out: np.ndarray | None = None
     ) -> dict[str, np.ndarray]:
-        """Samples at ``positions`` as numpy: ``raster`` (B, C, H, W) uint8 (decoded into
-        ``out`` if given), ``future_xy``, ``future_valid``, ``index`` (global)."""
+        """Samples at ``positions`` as numpy: ``raster`` (B, C, H, W) uint8 (into ``out``
+        if given), ``future_xy``, ``future_valid``, ``index`` (global)."""
         pos = np.asarray(positions, dtype=np.int64).reshape(-1)
         gidx = self.indices[pos]
         if out is None:
@@ -275,16 +306,16 @@ class MotionDataset(Dataset):
 
     # -- subsets
 
-    def subset(self, positions: Sequence[int] | np.ndarray) -> MotionDataset:
+    def subset(self, positions: Sequence[int] | np.ndarray) -> SampleDataset:
         """The samples at ``positions`` of this dataset, in that order."""
         pos = np.asarray(positions, dtype=np.int64).reshape(-1)
         if pos.size and (pos.min() < -len(self) or pos.max() >= len(self)):
             raise IndexError(f"positions out of range for {len(self)} samples")
-        return MotionDataset(self.stores, self.indices[pos], _fields=self._fields)
+        return self._with_indices(self.indices[pos])
 
     def subsample(
         self, fraction: float | None = None, *, n: int | None = None, seed: int = 0
-    ) -> MotionDataset:
+    ) -> SampleDataset:
         """A deterministic random subset of ``fraction`` of the samples (or ``n`` of them),
         kept in dataset order."""
         if (fraction is None) == (n is None):
@@ -304,7 +335,7 @@ class MotionDataset(Dataset):
         *,
         seed: int = 0,
         by: Literal["sample", "scenario"] = "sample",
-    ) -> list[MotionDataset]:
+    ) -> list[SampleDataset]:
         """Disjoint random subsets with about the given fractions (summing to at most 1;
         leftover samples are in no subset), each in dataset order. ``by="scenario"``
         splits whole scenarios (no scenario on two sides; fractions then count
@@ -328,3 +359,95 @@ class MotionDataset(Dataset):
             side[order[lo:hi]] = s
         sample_side = side[group]
         return [self.subset(np.nonzero(sample_side == s)[0]) for s in range(len(fr))]
+
+
+class MotionDataset(SampleDataset):
+    """Samples of one or several rasterkit stores, concatenated (see the module doc).
+
+    Args:
+        stores: store paths/URLs or opened :class:`~rasterkit.store.Store` objects.
+        indices: global indices (over the concatenated stores) this dataset exposes, in
+            order; default all.
+
+    Targets and metadata (``future_xy``, ``future_valid`` and :data:`META_FIELDS`,
+    about 0.7 KB per sample) are read once per store on first use and shared by
+    subsets; rasters are read on demand.
+    """
+
+    def __init__(
+        self,
+        stores: StoreLike | Sequence[StoreLike],
+        indices: Sequence[int] | np.ndarray | None = None,
+        *,
+        _fields: dict[str, np.ndarray] | None = None,
+    ) -> None:
+        self.stores = as_stores(stores)
+        if not self.stores:
+            raise ValueError("at least one store is needed")
+        shapes = {s.raster_shape for s in self.stores}
+        if len(shapes) != 1:
+            raise ValueError(f"stores have different raster shapes: {sorted(shapes)}")
+        names = {tuple(s.channel_names) for s in self.stores}
+        if len(names) != 1:
+            raise ValueError("stores have different raster channels; they cannot be mixed")
+        sizes = [len(s) for s in self.stores]
+        self.offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+        self.total = int(self.offsets[-1])
+        self.indices = self._check_indices(indices)
+        self._fields = _fields
+        self.rasters = StoreRasters(self.stores, self.offsets, self.raster_shape)
+
+    # -- description
+
+    @property
+    def raster_shape(self) -> tuple[int, int, int]:
+        """(C, H, W) of every raster."""
+        return self.stores[0].raster_shape
+
+    @property
+    def channel_names(self) -> list[str]:
+        """Raster channel names."""
+        return self.stores[0].channel_names
+
+    @property
+    def raster_spec(self) -> dict[str, Any]:
+        """The raster spec the (first) store was converted with."""
+        return self.stores[0].raster_spec
+
+    def __repr__(self) -> str:
+        return f"<MotionDataset {len(self)} of {self.total} samples in {len(self.stores)} stores>"
+
+    def provenance(self) -> list[dict[str, Any]]:
+        """Per store: url, number of samples and the store's root attributes (what it
+        was converted from and how), for run configs."""
+        out = []
+        for s in self.stores:
+            attrs = s.attrs
+            attrs.pop("schema", None)
+            out.append({"url": s.url, "kind": "store", "n_samples": len(s), "attrs": attrs})
+        return out
+
+    def sample_groups(self) -> None:
+        """None: a store reads any sample as fast as any other, so there is no grouping."""
+        return None
+
+    def _with_indices(self, indices: np.ndarray) -> MotionDataset:
+        return MotionDataset(self.stores, indices, _fields=self._fields)
+
+    # -- fields
+
+    @property
+    def fields(self) -> dict[str, np.ndarray]:
+        """Targets and :data:`META_FIELDS` of *all* samples, by global index."""
+        if self._fields is None:
+            parts: dict[str, list[np.ndarray]] = {k: [] for k in (*_TARGET_FIELDS, *META_FIELDS)}
+            for s in self.stores:
+                # A pickled copy has no caches, so the store's own cache of every small
+                # field is not kept alive beside ours.
+                fresh = pickle.loads(pickle.dumps(s))
+                sf = fresh.sample_fields
+                for k in parts:
+                    parts[k].append(sf[k])
+                del fresh, sf
+            self._fields = {k: np.concatenate(v) for k, v in parts.items()}
+        return self._fields

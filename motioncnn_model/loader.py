@@ -1,11 +1,16 @@
 """The batch loader: batches of a dataset delivered on the training device.
 
 :class:`BatchLoader` iterates an :class:`~motioncnn_model.sampler.EpochBatchSampler`'s
-batches of a :class:`~motioncnn_model.dataset.MotionDataset` and yields them on the
-target device: ``raster`` float32 ``uint8 / 255`` (the authors' only normalisation;
-``normalize=False`` keeps uint8), ``future_xy``, ``future_valid`` on the device,
-``index`` on the CPU. Rasters cross the process boundary and the PCIe bus as uint8 and
-are converted on the device.
+batches of a :class:`~motioncnn_model.dataset.SampleDataset` (stores, or TFRecord shards
+rasterized by the workers) and yields them on the target device: ``raster`` float32
+``uint8 / 255`` (the authors' only normalisation; ``normalize=False`` keeps uint8),
+``future_xy``, ``future_valid`` on the device, ``index``, ``current_xy`` and ``yaw``
+(the agent frame of each sample) on the CPU. Rasters cross the process boundary and the
+PCIe bus as uint8 and are converted on the device.
+
+Work items: a worker gets one *window* of the sampler's consecutive batches at a time
+(:meth:`~motioncnn_model.sampler.EpochBatchSampler.windows`; one batch for stores) and
+returns its batches together, so a shard worker parses each scene of the window once.
 
 How rasters travel (``transport``; profiled with ``benchmarks/loader.py``, figures in
 docs/performance.md). Handing a whole uint8 batch from a worker to the main process
@@ -30,14 +35,19 @@ it (on the device); the default keeps the store's (C, H, W).
 Augmentation (off by default): ``mirror_p`` mirrors a sample about the agent's heading
 axis with that probability (raster rows flipped, ``future_xy[..., 1]`` negated; needs
 the target pixel on the middle row, as in the MotionCNN geometry). Note that mirroring
-turns right-hand traffic into left-hand traffic. Each sample's coin flip is a hash
-of ``(seed, epoch, sample index)``: resumed runs see the same flips, and so do runs
-on any number of ranks or with any batch size.
+turns right-hand traffic into left-hand traffic. ``rotate_deg`` and ``shift_m`` (shard
+input only: the raster is drawn again) turn and shift each sample's agent frame
+(:class:`~motioncnn_model.augment.FrameAugment`); the workers draw raster, history and
+targets from the moved frame, and the batch's ``current_xy``/``yaw`` are that frame's.
+Each sample's draws are a hash of ``(seed, epoch, sample index)``
+(:func:`~motioncnn_model.augment.uniform`): resumed runs see the same flips and frames,
+and so do runs on any number of ranks, workers or with any batch size.
 """
 
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import queue
 import threading
@@ -47,14 +57,18 @@ from typing import Any, Literal
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader, Dataset, Sampler
 
-from motioncnn_model.dataset import MotionDataset, StoreRasters
+from motioncnn_model.augment import MIRROR_STREAM, FrameAugment, uniform
+from motioncnn_model.dataset import RasterSource, SampleDataset
 from motioncnn_model.sampler import EpochBatchSampler
+from rasterkit.errors import RasterkitError
 
 __all__ = ["TRANSPORTS", "BatchLoader", "pack_masks", "resolve_device", "unpack_masks"]
 
 TRANSPORTS = ("auto", "compressed", "packed", "raw")
+#: The per-sample fields a batch carries besides the raster (the frame's own where it moved).
+_FRAME_KEYS = ("future_xy", "future_valid", "current_xy", "yaw")
 Transport = Literal["auto", "compressed", "packed", "raw"]
 
 
@@ -135,11 +149,27 @@ def _unpack_torch(packed: Mapping[str, Any], device: torch.device) -> torch.Tens
     return out_t
 
 
-class _RasterSource(Dataset):
-    """What the DataLoader (and its workers) run: one batch of dataset positions -> a
-    raster payload for the main process."""
+class _WorkItems(Sampler):
+    """What the DataLoader hands its workers: ``(epoch, [batch, ...])``, one window of
+    the sampler's current epoch at a time, from its start batch."""
 
-    def __init__(self, rasters: StoreRasters, indices: np.ndarray, transport: str):
+    def __init__(self, sampler: EpochBatchSampler) -> None:
+        self.sampler = sampler
+
+    def __iter__(self) -> Iterator[tuple[int, list[list[int]]]]:
+        s = self.sampler
+        for window in s.windows(s.epoch, s.start):
+            yield s.epoch, [b.tolist() for b in window]
+
+    def __len__(self) -> int:
+        return len(self.sampler.windows(self.sampler.epoch, self.sampler.start))
+
+
+class _RasterSource(Dataset):
+    """What the DataLoader (and its workers) run: one work item (a window of batches of
+    dataset positions) -> one raster payload per batch for the main process."""
+
+    def __init__(self, rasters: RasterSource, indices: np.ndarray, transport: str):
         self.rasters = rasters
         self.indices = indices
         self.transport = transport
@@ -151,21 +181,56 @@ class _RasterSource(Dataset):
     def __len__(self) -> int:
         return len(self.indices)
 
-    def __getitem__(self, positions: list[int]) -> dict[str, Any]:
-        gidx = self.indices[np.asarray(positions, dtype=np.int64)]
+    def __getitem__(self, item: tuple[int, list[list[int]]]) -> list[dict[str, Any]]:
+        epoch, batches = item
+        gidx = [self.indices[np.asarray(b, dtype=np.int64)] for b in batches]
+        try:
+            return self._payloads(epoch, gidx)
+        except RasterkitError as exc:  # bad input (e.g. a corrupt shard record): say so
+            return [{"kind": "error", "index": gidx[0], "error": exc}]
+
+    def _payloads(self, epoch: int, gidx: list[np.ndarray]) -> list[dict[str, Any]]:
         if self.transport == "compressed":
-            return {"kind": "compressed", "index": gidx, **self.rasters.fetch_compressed(gidx)}
-        shape = (len(gidx), *self.rasters.shape)
-        if self.transport == "raw":  # a new array: it leaves this process
-            raster = np.empty(shape, np.uint8)
-            self.rasters.read(gidx, raster)
-            return {"kind": "raw", "index": gidx, "raster": torch.from_numpy(raster)}
-        # packed: only the packed copy leaves, so the decode buffers are reused
-        if self._buffers is None or self._buffers[0].shape[0] < shape[0]:
-            self._buffers = (np.empty(shape, np.uint8), np.empty(shape, np.uint8))
-        raster = self._buffers[0][: shape[0]]
-        self.rasters.read(gidx, raster)
-        return {"kind": "packed", "index": gidx, **pack_masks(raster, self._buffers[1])}
+            return [
+                {"kind": "compressed", "index": g, **self.rasters.fetch_compressed(g)} for g in gidx
+            ]
+        # All batches of the window are read in one call (a shard source parses each
+        # scene once), into one array: a new one for raw (it leaves this process), else
+        # reused buffers (only the packed copy leaves).
+        every = np.concatenate(gidx)
+        shape = (len(every), *self.rasters.shape)
+        if self.transport == "raw":
+            shared = _new_raster_tensor(shape)
+            raster = shared.numpy()
+        else:
+            if self._buffers is None or self._buffers[0].shape[0] < shape[0]:
+                self._buffers = (np.empty(shape, np.uint8), np.empty(shape, np.uint8))
+            raster = self._buffers[0][: shape[0]]
+        targets = self.rasters.read(every, raster, epoch)
+        out, lo = [], 0
+        for g in gidx:
+            hi = lo + len(g)
+            payload: dict[str, Any] = {"kind": self.transport, "index": g}
+            if targets is not None:
+                payload["targets"] = {k: v[lo:hi] for k, v in targets.items()}
+            if self.transport == "raw":
+                payload["raster"] = shared[lo:hi]
+            else:
+                payload.update(pack_masks(raster[lo:hi], self._buffers[1][lo:hi]))
+            out.append(payload)
+            lo = hi
+        return out
+
+
+def _new_raster_tensor(shape: tuple[int, ...]) -> torch.Tensor:
+    """A new uint8 tensor; inside a DataLoader worker in shared memory from the start (as
+    torch's ``default_collate`` makes its batches), so that handing it to the main
+    process sends a handle instead of copying the rasters into shared memory."""
+    empty = torch.empty(0, dtype=torch.uint8)
+    if torch.utils.data.get_worker_info() is None:
+        return torch.empty(shape, dtype=torch.uint8)
+    storage = empty._typed_storage()._new_shared(math.prod(shape), device="cpu")
+    return empty.new(storage).resize_(shape)
 
 
 class _HostBuffers:
@@ -246,8 +311,9 @@ class BatchLoader:
             epoch from its start batch (``sampler.set_epoch(epoch, start)``).
         device: where batches go (``"auto"``: CUDA if available).
         num_workers: DataLoader worker processes (0: read in this process).
-        transport: ``"auto"`` (compressed chunks where every store supports it, else
-            packed), ``"compressed"``, ``"packed"`` or ``"raw"`` (module doc).
+        transport: ``"auto"`` (the rasters' choice: for stores compressed chunks where
+            every store supports it, else packed; for shards raw), ``"compressed"``,
+            ``"packed"`` or ``"raw"`` (module doc).
         decode_threads: threads decoding compressed chunks in this process
             (default ``min(4, CPUs)``).
         prefetch: batches prepared ahead (per worker, and in this process).
@@ -256,7 +322,9 @@ class BatchLoader:
         transpose_hw: deliver (C, W, H) like the authors' code (default off).
         channels_last: channels-last memory format for the float raster (GPU).
         mirror_p: probability of the mirror augmentation (default 0: off).
-        seed: seed of the augmentation coin flips.
+        rotate_deg, shift_m: the largest turn (degrees) and shift (metres per axis) of
+            each sample's agent frame (default 0: off; shard input only).
+        seed: seed of the augmentation draws.
         background: prepare host batches in a background thread (default on).
         reuse_buffers: decode into a few reused host buffers instead of fresh ones
             (fresh 60 MB buffers cost as much in page faults as the decoding). Default:
@@ -267,12 +335,14 @@ class BatchLoader:
         multiprocessing_context: e.g. ``"spawn"``; default the platform's.
 
     Yields dicts: ``raster`` (B, C, H, W), ``future_xy`` (B, 80, 2), ``future_valid``
-    (B, 80) on the device, ``index`` (B,) int64 global indices on the CPU.
+    (B, 80) on the device; ``index`` (B,) int64 global indices, ``current_xy`` (B, 2) and
+    ``yaw`` (B,) float32 (each sample's agent frame: ``world = R(yaw) local +
+    current_xy``) on the CPU.
     """
 
     def __init__(
         self,
-        dataset: MotionDataset,
+        dataset: SampleDataset,
         sampler: EpochBatchSampler,
         *,
         device: str | torch.device = "auto",
@@ -285,6 +355,8 @@ class BatchLoader:
         transpose_hw: bool = False,
         channels_last: bool = False,
         mirror_p: float = 0.0,
+        rotate_deg: float = 0.0,
+        shift_m: float = 0.0,
         seed: int = 0,
         background: bool = True,
         reuse_buffers: bool | None = None,
@@ -299,11 +371,10 @@ class BatchLoader:
         self.sampler = sampler
         self.device = resolve_device(device)
         self.num_workers = int(num_workers)
-        supported = dataset.rasters.compressed_supported()
         if transport == "auto":
-            transport = "compressed" if supported else ("packed" if num_workers else "raw")
-        elif transport == "compressed" and not supported:
-            raise ValueError("these stores cannot hand out compressed chunks; use 'packed'")
+            transport = dataset.rasters.auto_transport(self.num_workers)  # type: ignore[assignment]
+        elif transport == "compressed" and not dataset.rasters.compressed_supported():
+            raise ValueError("these rasters cannot travel as compressed chunks; use 'packed'")
         self.transport: str = transport
         cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1
         self.decode_threads = max(1, int(decode_threads or min(4, cpus)))
@@ -317,16 +388,23 @@ class BatchLoader:
         self.background = background
         if self.mirror_p > 0:
             _check_mirror(dataset)
+        rasters = dataset.rasters
+        augment = FrameAugment(rotate_deg, shift_m, self.seed)
+        if augment.enabled:
+            rasters = rasters.augmented(augment)
         dataset.fields  # noqa: B018 - load targets before workers fork (shared copy-on-write)
-        self._source = _RasterSource(dataset.rasters, dataset.indices, self.transport)
+        self._source = _RasterSource(rasters, dataset.indices, self.transport)
+        # A worker holds a window of batches per work item: prefetch about `prefetch`
+        # batches per worker, in whole windows.
+        items = max(1, -(-self.prefetch // sampler.window))
         self._loader = DataLoader(
             self._source,
-            sampler=sampler,
+            sampler=_WorkItems(sampler),
             batch_size=None,
             num_workers=self.num_workers,
             collate_fn=_identity,
             pin_memory=False,
-            prefetch_factor=self.prefetch if self.num_workers else None,
+            prefetch_factor=items if self.num_workers else None,
             persistent_workers=self.num_workers > 0,
             timeout=timeout,
             worker_init_fn=_worker_init if self.num_workers else None,
@@ -376,12 +454,15 @@ class BatchLoader:
 
     def _host(self, payload: dict[str, Any], stop: threading.Event | None = None) -> dict[str, Any]:
         """Payload from the DataLoader -> host tensors ready for the device."""
+        if payload["kind"] == "error":  # a worker's input error, raised as it was
+            raise payload["error"]
         gidx = payload["index"]
         f = self.dataset.fields
+        # Targets seen from moved frames (augmentation) come with the payload.
+        t = payload.get("targets") or {k: f[k][gidx] for k in _FRAME_KEYS}
         out: dict[str, Any] = {
             "index": torch.from_numpy(np.asarray(gidx, dtype=np.int64)),
-            "future_xy": torch.from_numpy(f["future_xy"][gidx]),
-            "future_valid": torch.from_numpy(f["future_valid"][gidx]),
+            **{k: torch.from_numpy(np.ascontiguousarray(t[k])) for k in _FRAME_KEYS},
             "buffer": None,
         }
         kind = payload["kind"]
@@ -432,12 +513,19 @@ class BatchLoader:
             # the device copy (synchronous from pageable memory) or the float
             # conversion no longer needs the host buffer
             self._buffers.release(host["buffer"])
-        return {"raster": raster, "future_xy": xy, "future_valid": valid, "index": host["index"]}
+        return {
+            "raster": raster,
+            "future_xy": xy,
+            "future_valid": valid,
+            "index": host["index"],
+            "current_xy": host["current_xy"],
+            "yaw": host["yaw"],
+        }
 
     def _mirror(
         self, raster: torch.Tensor, xy: torch.Tensor, index: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        coin = _uniform(self.seed, self.sampler.epoch, index.numpy())
+        coin = uniform(self.seed, self.sampler.epoch, index.numpy(), MIRROR_STREAM)
         flip = torch.from_numpy(coin < self.mirror_p).to(raster.device)
         raster = torch.where(flip[:, None, None, None], raster.flip(-2), raster)
         sign = torch.where(flip, -1.0, 1.0).to(xy.dtype)
@@ -460,8 +548,9 @@ class BatchLoader:
             return self._finish(host)
 
         if not self.background:
-            for payload in it:
-                yield deliver(self._host(payload))
+            for payloads in it:
+                for payload in payloads:
+                    yield deliver(self._host(payload))
             return
         q: queue.Queue[Any] = queue.Queue(maxsize=self.prefetch)
         stop = threading.Event()
@@ -477,9 +566,10 @@ class BatchLoader:
 
         def produce() -> None:
             try:
-                for payload in it:
-                    if stop.is_set() or not put(self._host(payload, stop)):
-                        return
+                for payloads in it:
+                    for payload in payloads:
+                        if stop.is_set() or not put(self._host(payload, stop)):
+                            return
                 put(_End())
             except _Stopped:
                 return
@@ -501,24 +591,8 @@ class BatchLoader:
             thread.join()
 
 
-def _uniform(seed: int, epoch: int, index: np.ndarray) -> np.ndarray:
-    """Uniform [0, 1) float64 per index, a pure function of (seed, epoch, index):
-    splitmix64's finaliser over a mix of the three (counter-based, no RNG state)."""
-    with np.errstate(over="ignore"):
-        z = (
-            np.uint64(seed % 2**64) * np.uint64(0x9E3779B97F4A7C15)
-            + np.uint64(epoch % 2**64) * np.uint64(0xD1B54A32D192ED03)
-            + np.asarray(index).astype(np.uint64)
-            + np.uint64(0x9E3779B97F4A7C15)
-        )
-        z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
-        z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
-        z ^= z >> np.uint64(31)
-    return (z >> np.uint64(11)).astype(np.float64) * 2.0**-53
-
-
-def _check_mirror(dataset: MotionDataset) -> None:
-    spec = dataset.stores[0].raster_spec
+def _check_mirror(dataset: SampleDataset) -> None:
+    spec = dataset.raster_spec
     geometry = spec.get("geometry") or {}
     _, h, _ = dataset.raster_shape
     row = (geometry.get("target_pixel") or [None, None])[1]

@@ -1,7 +1,8 @@
 """Inference: per-sample confidences and trajectories in the agent and world frames.
 
-:func:`predict` runs a model over stores (in store order) and returns numpy arrays,
-one row per sample:
+:func:`predict` runs a model over stores or TFRecord shards (in sample order: store
+order, or for shards the order ``rasterkit convert`` would store them in) and returns
+numpy arrays, one row per sample:
 
 ==========================  =================  =========================================
 key                         shape, dtype       meaning
@@ -12,27 +13,31 @@ key                         shape, dtype       meaning
 ``object_id``               (N,) int64         WOMD ``state/id`` of the agent
 ``scenario_id``             (N,) str           WOMD scenario id
 ``agent_type``              (N,) int8          1 vehicle, 2 pedestrian, 3 cyclist, ...
-``current_xy``, ``yaw``     (N, 2), (N,) f32   the stored frame ``c`` and heading
-``index``                   (N,) int64         global sample index over the stores
+``current_xy``, ``yaw``     (N, 2), (N,) f32   the frame ``c`` and heading used
+``index``                   (N,) int64         global sample index over the inputs
 ==========================  =================  =========================================
 
 Modes keep the model's order (not sorted by confidence). The world transform is the
-inverse of the store's ``local = R(-yaw) (world - c)``, computed in float64.
+inverse of the store's ``local = R(-yaw) (world - c)``, computed in float64, with each
+batch's own frame (``current_xy``, ``yaw``): the stored one, or the moved frame where
+``augment`` turns and shifts the frames (test-time augmentation of shard input), whose
+predictions are so mapped back to the world.
 ``motioncnn predict`` writes these arrays to one ``.npz`` file (``numpy.load``).
 """
 
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 import torch
 
-from motioncnn_model.dataset import MotionDataset, StoreLike
+from motioncnn_model.augment import FrameAugment
+from motioncnn_model.inputs import InputLike, open_dataset
 from motioncnn_model.loader import BatchLoader, resolve_device
 from motioncnn_model.sampler import EpochBatchSampler
+from rasterkit.convert import ConvertOptions
 
 __all__ = ["PREDICTION_KEYS", "local_to_world", "predict", "save_predictions"]
 
@@ -66,7 +71,7 @@ def local_to_world(local: np.ndarray, current_xy: np.ndarray, yaw: np.ndarray) -
 @torch.no_grad()
 def predict(
     model: torch.nn.Module,
-    stores: StoreLike | Sequence[StoreLike] | MotionDataset,
+    stores: InputLike,
     batch_size: int = 64,
     device: str | torch.device = "auto",
     *,
@@ -74,19 +79,27 @@ def predict(
     amp: bool | None = None,
     transpose_hw: bool = False,
     transport: str = "auto",
+    shard_options: ConvertOptions | None = None,
+    augment: FrameAugment | None = None,
 ) -> dict[str, np.ndarray]:
-    """Predictions of ``model`` for every sample of ``stores`` (see the module doc).
+    """Predictions of ``model`` for every sample of ``stores`` (see the module doc): store
+    paths, TFRecord shards (read with ``shard_options``, the conversion's options;
+    default the default preset), or a dataset (:func:`motioncnn_model.inputs.open_dataset`).
 
     ``amp`` (bf16 autocast) defaults to on for CUDA; ``transpose_hw`` must match how the
-    model was trained (a checkpoint's config says: ``load_model(...)[1]``).
+    model was trained (a checkpoint's config says: ``load_model(...)[1]``). ``augment``
+    (shard input only) predicts from moved frames (epoch 0 of its draws).
     """
-    dataset = stores if isinstance(stores, MotionDataset) else MotionDataset(stores)
+    dataset = open_dataset(stores, shard_options, workers=max(1, num_workers))
     dev = resolve_device(device)
     use_amp = dev.type == "cuda" if amp is None else bool(amp)
     model = model.to(dev)
     was_training = model.training
     model.eval()
-    sampler = EpochBatchSampler(len(dataset), batch_size, shuffle=False, drop_last=False)
+    sampler = EpochBatchSampler(
+        len(dataset), batch_size, shuffle=False, drop_last=False, groups=dataset.sample_groups()
+    )
+    augment = augment or FrameAugment()
     loader = BatchLoader(
         dataset,
         sampler,
@@ -95,8 +108,11 @@ def predict(
         transport=transport,  # type: ignore[arg-type]
         transpose_hw=transpose_hw,
         channels_last=dev.type == "cuda",
+        rotate_deg=augment.rotate_deg,
+        shift_m=augment.shift_m,
+        seed=augment.seed,
     )
-    confs, trajs, idx = [], [], []
+    confs, trajs, idx, frames = [], [], [], []
     try:
         for batch in loader:
             with torch.autocast(device_type=dev.type, dtype=torch.bfloat16, enabled=use_amp):
@@ -104,6 +120,7 @@ def predict(
             confs.append(torch.softmax(logits.float(), dim=-1).cpu())
             trajs.append(traj.float().cpu())
             idx.append(batch["index"])
+            frames.append((batch["current_xy"], batch["yaw"]))
     finally:
         loader.close()
         model.train(was_training)
@@ -113,13 +130,15 @@ def predict(
         conf = torch.cat(confs).numpy()
         local = torch.cat(trajs).numpy()
         gidx = torch.cat(idx).numpy()
+        c = torch.cat([f[0] for f in frames]).numpy()
+        yaw = torch.cat([f[1] for f in frames]).numpy()
     else:
         conf = np.zeros((0, k or 0), np.float32)
         local = np.zeros((0, k or 0, t or 0, 2), np.float32)
         gidx = np.zeros((0,), np.int64)
+        c, yaw = np.zeros((0, 2), np.float32), np.zeros((0,), np.float32)
     fields = dataset.fields
     meta = {name: fields[name][gidx] for name in ("object_id", "scenario_id", "agent_type")}
-    c, yaw = fields["current_xy"][gidx], fields["yaw"][gidx]
     return {
         "confidences": conf.astype(np.float32),
         "trajectories": local.astype(np.float32),

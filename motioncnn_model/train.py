@@ -79,8 +79,9 @@ from motioncnn_model.checkpoint import (
     set_rng_state,
 )
 from motioncnn_model.config import DEFAULT_STEPS, TrainConfig, check_resume
-from motioncnn_model.dataset import MotionDataset
+from motioncnn_model.dataset import MotionDataset, SampleDataset
 from motioncnn_model.distributed import RankGroup
+from motioncnn_model.inputs import open_dataset
 from motioncnn_model.loader import BatchLoader, resolve_device
 from motioncnn_model.loss import mixture_nll
 from motioncnn_model.model import MotionCNN
@@ -144,15 +145,28 @@ def total_steps(config: TrainConfig, batches_per_epoch: int) -> int:
     return DEFAULT_STEPS
 
 
-def _datasets(config: TrainConfig) -> tuple[MotionDataset, MotionDataset | None]:
-    """The training set (``train_fraction`` of the stores) and the validation set
-    (``val_limit`` samples of them; None without ``val`` stores)."""
-    train_ds = MotionDataset(config.train)
+def _open(config: TrainConfig, paths: list[str]) -> SampleDataset:
+    """The dataset of ``paths``: stores, or TFRecord shards read with the run's shard
+    options (refused with stores, which carry their own spec and selection)."""
+    ds = open_dataset(paths, config.convert_options(), workers=config.workers)
+    given = config.shard_options_given()
+    if isinstance(ds, MotionDataset) and given:
+        raise ValueError(
+            f"{', '.join(given)} apply to TFRecord shard input; the stores given carry "
+            "the spec and selection they were converted with"
+        )
+    return ds
+
+
+def _datasets(config: TrainConfig) -> tuple[SampleDataset, SampleDataset | None]:
+    """The training set (``train_fraction`` of the stores or shards) and the validation
+    set (``val_limit`` samples of its own; None without ``val`` inputs)."""
+    train_ds = _open(config, config.train)
     if config.train_fraction is not None:
         train_ds = train_ds.subsample(config.train_fraction, seed=config.seed)
     if not config.val:
         return train_ds, None
-    val_ds = MotionDataset(config.val)
+    val_ds = _open(config, config.val)
     if config.val_limit is not None and config.val_limit < len(val_ds):
         val_ds = val_ds.subsample(n=config.val_limit, seed=config.seed)
     if val_ds.raster_shape != train_ds.raster_shape:
@@ -230,7 +244,13 @@ class Trainer:
         ckpt = _open_run(self.out, config, resume)
 
         _seed_everything(config.seed)
+        # Rank 0 indexes TFRecord shards first (into the cache), the others then read
+        # its index instead of parsing every shard again.
+        if not self.is_main:
+            self.ranks.barrier()
         self.train_set, self.val_set = _datasets(config)
+        if self.is_main:
+            self.ranks.barrier()
         model = build_model(config, self.train_set.raster_shape[0], fresh=ckpt is None)
         model.to(self.device)
         if self.channels_last:
@@ -267,6 +287,8 @@ class Trainer:
             drop_last=True,
             rank=self.rank,
             world_size=self.world_size,
+            groups=self.train_set.sample_groups(),
+            window=config.shuffle_window,
         )
         self.batches_per_epoch = self.sampler.batches_per_epoch()
         if self.batches_per_epoch < 1:
@@ -282,7 +304,13 @@ class Trainer:
             "channels_last": self.channels_last,
         }
         self.loader = BatchLoader(
-            self.train_set, self.sampler, mirror_p=config.mirror_p, seed=config.seed, **loader_kw
+            self.train_set,
+            self.sampler,
+            mirror_p=config.mirror_p,
+            rotate_deg=config.aug_rotate,
+            shift_m=config.aug_shift,
+            seed=config.seed,
+            **loader_kw,
         )
         self.val_loader: BatchLoader | None = None
         if self.val_set is not None:
@@ -293,6 +321,8 @@ class Trainer:
                 drop_last=False,
                 rank=self.rank,
                 world_size=self.world_size,
+                groups=self.val_set.sample_groups(),
+                window=config.shuffle_window,
             )
             self.val_loader = BatchLoader(self.val_set, val_sampler, **loader_kw)
 
@@ -418,6 +448,7 @@ class Trainer:
                 "channels_last": self.channels_last,
                 "in_channels": self.train_set.raster_shape[0],
                 "raster_shape": list(self.train_set.raster_shape),
+                "raster_spec": self.train_set.raster_spec,
                 "n_train": len(self.train_set),
                 "n_val": len(self.val_set) if self.val_set is not None else 0,
                 "world_size": self.world_size,

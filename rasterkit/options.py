@@ -65,13 +65,14 @@ def option(default: Any = MISSING, *, default_factory: Any = MISSING, **spec: An
     )
 
 
-def option_like(cls: type, name: str, **changes: Any) -> Any:
+def option_like(cls: type, name: str, *, help_prefix: str = "", **changes: Any) -> Any:
     """A dataclass field declared as field ``name`` of ``cls`` is: the same default and
-    :class:`Option`, with ``changes`` to the Option (e.g. ``resumable``). For a class
-    that offers another class's option (the training options offer the conversion's),
-    so that the option stays declared once."""
+    :class:`Option`, with ``changes`` to the Option (e.g. ``resumable``) and
+    ``help_prefix`` before its help. For a class that offers another class's option (the
+    training options offer the conversion's), so that the option stays declared once."""
     (f,) = [f for f in dataclasses.fields(cls) if f.name == name]
-    spec = dataclasses.replace(f.metadata[OPTION_KEY], **changes)
+    spec: Option = f.metadata[OPTION_KEY]
+    spec = dataclasses.replace(spec, help=help_prefix + spec.help, **changes)
     return dataclasses.field(
         default=f.default, default_factory=f.default_factory, metadata={OPTION_KEY: spec}
     )

@@ -41,15 +41,29 @@ class Rasterizer:
         """The agent frame of each target."""
         return [AgentFrame.for_agent(scene, int(a), self.geometry) for a in agent_indices]
 
-    def render(self, scene: Scene, frames: Sequence[AgentFrame]) -> np.ndarray:
-        """Rasters (N, C, H, W) uint8 for the targets of ``frames`` in ``scene``."""
+    def render(
+        self,
+        scene: Scene,
+        frames: Sequence[AgentFrame],
+        out: np.ndarray | None = None,
+        rows: Sequence[int] | None = None,
+    ) -> np.ndarray:
+        """Rasters (N, C, H, W) uint8 for the targets of ``frames`` in ``scene``.
+
+        With ``out`` (M, C, H, W) uint8, frame ``i`` is drawn straight into
+        ``out[rows[i]]`` (``rows`` default ``0..N-1``) and ``out`` is returned: a loader
+        that gathers many scenes' targets into one batch saves a copy per raster.
+        """
         g = self.geometry
-        out = np.empty((len(frames), self.n_channels, g.height, g.width), np.uint8)
-        out[:] = self.background[None, :, None, None]
+        if out is None:
+            out = np.empty((len(frames), self.n_channels, g.height, g.width), np.uint8)
+        targets = range(len(frames)) if rows is None else [int(r) for r in rows]
+        for r in targets:
+            out[r] = self.background[:, None, None]
         if not frames:
             return out
         prepared = [layer.prepare(scene) for layer in self.layers]
-        for i, frame in enumerate(frames):
+        for r, frame in zip(targets, frames):
             for layer, prep, sl in zip(self.layers, prepared, self._slices):
-                layer.render(prep, frame, out[i, sl])
+                layer.render(prep, frame, out[r, sl])
         return out

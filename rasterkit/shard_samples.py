@@ -36,9 +36,9 @@ from rasterkit.samples import sample_arrays, scene_arrays
 from rasterkit.scene import Scene
 from rasterkit.shard_index import ShardIndex, fingerprint, index_shards
 from rasterkit.store.format import N_AGENT_SLOTS, SCHEMA, SMALL_SAMPLE_FIELDS, part_name
-from rasterkit.womd.tfrecord import open_source, read_record_at, resolve_inputs
+from rasterkit.womd.tfrecord import is_url, open_source, read_record_at, resolve_inputs
 
-__all__ = ["FrameAdjust", "ShardSamples", "open_shards"]
+__all__ = ["FrameAdjust", "ShardSamples", "is_store", "open_samples", "open_shards"]
 
 #: Moves the agent frames of some samples (global indices, their frames) -> new frames.
 FrameAdjust = Callable[[np.ndarray, list[AgentFrame]], list[AgentFrame]]
@@ -275,10 +275,9 @@ class ShardSamples:
             frames = self.rasterizer.frames(scene, slot[rows])
             if adjust is not None:
                 frames = adjust(gidx[rows], frames)
-            rasters = self.rasterizer.render(scene, frames)
-            out[rows] = rasters
+            self.rasterizer.render(scene, frames, out, rows)
             if moved is not None:
-                arrays = sample_arrays(scene, frames, rasters)
+                arrays = sample_arrays(scene, frames, out[rows])
                 for name in FRAME_FIELDS:
                     moved[name][rows] = arrays[name]
         return moved
@@ -392,3 +391,38 @@ def open_shards(
         sources, options, cache_dir=cache_dir, workers=workers, on_shard=on_shard
     )
     return ShardSamples(indexes, options)
+
+
+def is_store(path: str | os.PathLike[str]) -> bool:
+    """Whether ``path`` (a path or fsspec URL) is a rasterkit store (a directory with a
+    ``zarr.json``) rather than TFRecord shards (files, globs, directories of shards)."""
+    path = os.fspath(path)
+    if is_url(path):
+        import fsspec
+
+        try:
+            fs, root = fsspec.core.url_to_fs(path)
+            return bool(fs.isfile(root.rstrip("/") + "/zarr.json"))
+        except (OSError, ValueError, ImportError):
+            return False
+    return os.path.isfile(os.path.join(os.path.expanduser(path), "zarr.json"))
+
+
+def open_samples(
+    inputs: str | os.PathLike[str] | Sequence[str | os.PathLike[str]],
+    options: ConvertOptions | None = None,
+    **shard_kwargs: Any,
+) -> Any:
+    """One store (:func:`rasterkit.store.open_store`) or the TFRecord shards of
+    ``inputs`` (:func:`open_shards` with ``options`` and ``shard_kwargs``), whichever
+    they are (:func:`is_store`): what reads like a store. Several stores, or stores
+    mixed with shards, are a ValueError."""
+    items = [inputs] if isinstance(inputs, (str, os.PathLike)) else list(inputs)
+    stores = [os.fspath(p) for p in items if is_store(p)]
+    if not stores:
+        return open_shards(items, options, **shard_kwargs)
+    if len(items) > 1:
+        raise ValueError(f"give one store or TFRecord shards, not {', '.join(map(str, items))}")
+    from rasterkit.store import open_store
+
+    return open_store(stores[0])
