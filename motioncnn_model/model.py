@@ -23,6 +23,7 @@ use ``pretrained=False``: the machines they run on cannot download weights.
 from __future__ import annotations
 
 import contextlib
+import difflib
 import logging
 import os
 import sys
@@ -89,6 +90,8 @@ def resolve_backbone(name: str) -> str:
     arch = name.split(".", 1)[0]
     if not timm.is_model(arch):
         close = timm.list_models(f"*{arch}*")[:10]
+        if not close:  # a typo: the spelling nearest the name
+            close = difflib.get_close_matches(arch, timm.list_models(), n=5, cutoff=0.7)
         hint = f" (did you mean {', '.join(close)}?)" if close else ""
         raise ValueError(f"unknown timm backbone {name!r}{hint}")
     return name

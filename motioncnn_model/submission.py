@@ -41,6 +41,7 @@ from __future__ import annotations
 import gzip
 import io
 import os
+import re
 import tarfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -224,14 +225,28 @@ MotionChallengeSubmission: Any = _CLASSES["MotionChallengeSubmission"]
 _INT32_MIN, _INT32_MAX = -(2**31), 2**31 - 1
 
 
+#: A parameter count as the challenge writes it: a number with a K/M/B/T suffix.
+_NUM_PARAMETERS = re.compile(r"\d+(\.\d+)?[KMBTkmbt]")
+
+
 def format_num_parameters(count: int | str) -> str:
     """``num_model_parameters`` as the challenge wants it: an integer with a K/M/B/T suffix.
 
-    A string is returned stripped; an integer is rounded to the largest suffix that keeps
-    at least one unit, e.g. ``22_855_952 -> "23M"``, ``950 -> "950"``.
+    A string must be such a count (``"23M"``, ``"1.5B"``, ``"950"``; a plain integer
+    string is formatted like an integer) and is returned with its suffix upper-cased; an
+    integer is rounded to the largest suffix that keeps at least one unit, e.g.
+    ``22_855_952 -> "23M"``, ``950 -> "950"``. Raises :class:`ValueError` otherwise.
     """
     if isinstance(count, str):
-        return count.strip()
+        text = count.strip()
+        if text.isdigit():
+            return format_num_parameters(int(text))
+        if not _NUM_PARAMETERS.fullmatch(text):
+            raise ValueError(
+                f"num_model_parameters must be an integer with a K/M/B/T suffix "
+                f"(e.g. 23M, 1.5B) or a plain count, got {count!r}"
+            )
+        return text[:-1] + text[-1].upper()
     n = int(count)
     if n < 0:
         raise ValueError(f"a parameter count must be >= 0, got {n}")

@@ -49,6 +49,12 @@ def test_other_sizes_and_names() -> None:
         resolve_backbone("resnet_does_not_exist")
 
 
+@pytest.mark.parametrize(("typo", "meant"), [("resnet81", "resnet18"), ("xeption71", "xception71")])
+def test_a_misspelt_backbone_names_the_close_matches(typo: str, meant: str) -> None:
+    with pytest.raises(ValueError, match=rf"did you mean .*\b{meant}\b"):
+        resolve_backbone(typo)
+
+
 def test_local_backbone_weights_are_adapted(tmp_path: Path) -> None:
     timm = import_timm()
     torch.manual_seed(1)

@@ -360,6 +360,19 @@ def test_invalid_submissions_are_refused(store, preds, tmp_path):
     assert sub.format_num_parameters(" 20M ") == "20M"
 
 
+@pytest.mark.parametrize(
+    ("given", "written"), [("1.5b", "1.5B"), ("950", "950"), ("22855952", "23M"), ("12k", "12K")]
+)
+def test_num_model_parameters_strings_are_counts(given, written):
+    assert sub.format_num_parameters(given) == written
+
+
+@pytest.mark.parametrize("given", ["lots", "23X", "M", "1e6", "-5M", ""])
+def test_num_model_parameters_that_are_not_counts_are_refused(given):
+    with pytest.raises(ValueError, match="K/M/B/T suffix"):
+        sub.format_num_parameters(given)
+
+
 def test_cli_submit_writes_the_tarball(store, preds, tmp_path):
     np.savez(tmp_path / "p.npz", **preds)
     args = [
