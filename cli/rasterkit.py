@@ -370,12 +370,14 @@ def info(store_path: str, as_json: bool) -> None:
 
 
 def _info_report(store: Store, store_path: str) -> dict[str, Any]:
-    """What ``info`` prints, as JSON-able data (reads every part's small fields)."""
+    """What ``info`` prints, as JSON-able data (reads every part's small fields and
+    raster metadata, so that a damaged part fails here)."""
     from rasterkit.scene import AGENT_TYPE_NAMES
 
     attrs = store.attrs
     n = len(store)
     types = Counter(store.sample_fields["agent_type"].tolist()) if n else Counter()
+    direct = store.compressed_rasters() is not None
     return {
         "store": store_path,
         "samples": n,
@@ -392,6 +394,7 @@ def _info_report(store: Store, store_path: str) -> dict[str, Any]:
         "format_version": attrs.get("format_version"),
         "rasterkit_version": attrs.get("rasterkit_version"),
         "finalized": attrs.get("finalized"),
+        "direct_raster_reads": direct,
     }
 
 
@@ -410,7 +413,8 @@ def _print_info(report: dict[str, Any]) -> None:
     click.echo(f"raster      {c} x {h} x {w} uint8, preset {report['preset']}")
     for layer in report["layers"] or []:
         params = ", ".join(f"{k}={v}" for k, v in layer.get("params", {}).items())
-        click.echo(f"  layer     {layer['name']} ({len(layer['channels'])} ch): {params}")
+        name = layer.get("name", layer.get("layer"))
+        click.echo(f"  layer     {name} ({len(layer.get('channels', []))} ch): {params}")
     opts = report["options"] or {}
     click.echo(f"selection   {opts.get('selection')}, limit {opts.get('limit')}")
     size, files = report["bytes_on_disk"], report["files"]
@@ -458,6 +462,7 @@ class _BytesProgress:
         self.done = 0
 
     def update(self, done: int, total: int) -> None:
+        """``done`` of ``total`` bytes checked."""
         if not self.enabled:
             return
         if self.bar is None:
@@ -470,6 +475,7 @@ class _BytesProgress:
         self.done = done
 
     def close(self) -> None:
+        """Close the bar, if one was shown."""
         if self.bar is not None:
             self.bar.close()
 

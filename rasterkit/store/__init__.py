@@ -8,7 +8,8 @@ This package is the one place that knows the on-disk format (documented in
       parts/
         zarr.json               group
         00017/                  one committed part per input shard (source index)
-          zarr.json             group; attributes: complete, n_samples, n_scenes, attrs;
+          zarr.json             group; attributes: complete, n_samples, n_scenes, attrs,
+                                manifest (size, crc32c of every other file of the part);
                                 the commit marker (written last, or renamed into place)
           raster/               (N, C, H, W) uint8, sharded, one sample per inner chunk
           future_xy/ ...        other per-sample arrays, one chunk each
@@ -34,8 +35,14 @@ Modules, one concern each:
   rasters, shard index cache, file descriptors).
 * :mod:`~rasterkit.store.shards`: the hand-written decoder of the zarr v3 sharded
   raster arrays, which reads one sample without zarr indexing.
+* :mod:`~rasterkit.store.checks`: what open and a part's first read check (the
+  committed parts against the root attributes, every written file present), raising
+  :class:`DamagedStoreError`.
+* :mod:`~rasterkit.store.verify`: the per-part manifest (size and crc32c of every
+  file) and :func:`verify_store`, the full check behind ``rasterkit verify``.
 """
 
+from rasterkit.store.checks import DamagedStoreError, UnfinalizedStoreWarning
 from rasterkit.store.format import (
     COMPLETE_KEY,
     DEFAULT_RASTER_CODEC,
@@ -51,6 +58,7 @@ from rasterkit.store.format import (
     validate_fields,
 )
 from rasterkit.store.reader import CompressedRasters, Store, open_store
+from rasterkit.store.verify import VerifyReport, verify_store
 from rasterkit.store.writer import PartWriter, StoreWriter, create_store, write_part
 
 __all__ = [
@@ -64,13 +72,17 @@ __all__ = [
     "SCHEMA",
     "TMP_PREFIX",
     "CompressedRasters",
+    "DamagedStoreError",
     "FieldSpec",
     "PartWriter",
     "Store",
     "StoreWriter",
+    "UnfinalizedStoreWarning",
+    "VerifyReport",
     "create_store",
     "open_store",
     "part_name",
     "validate_fields",
+    "verify_store",
     "write_part",
 ]

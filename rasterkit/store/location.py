@@ -158,6 +158,32 @@ class Location:
             return total
         return int(self.fs.du(self.path(key), total=True))
 
+    def file_sizes(self, key: str) -> dict[str, int]:
+        """Every file under ``key`` as {key relative to ``key``: size in bytes}; one
+        listing (``find``) on fsspec, a directory walk on local paths. Empty if
+        ``key`` does not exist."""
+        out: dict[str, int] = {}
+        if self.local:
+            base = self.path(key)
+            for dirpath, _dirs, files in os.walk(base):
+                rel = os.path.relpath(dirpath, base).replace(os.sep, "/")
+                for name in files:
+                    with contextlib.suppress(FileNotFoundError):
+                        size = os.stat(os.path.join(dirpath, name)).st_size
+                        out[name if rel == "." else f"{rel}/{name}"] = size
+            return out
+        base = self.path(key).rstrip("/")
+        try:
+            found = self.fs.find(base, detail=True)
+        except FileNotFoundError:
+            return out
+        strip = base.lstrip("/") + "/"
+        for path, info in found.items():
+            rel = str(path).lstrip("/")
+            if rel.startswith(strip) and info.get("type", "file") == "file":
+                out[rel[len(strip) :]] = int(info.get("size") or 0)
+        return out
+
     def count_files(self, key: str = "") -> int:
         """Number of files (objects) under ``key``."""
         if self.local:

@@ -4,6 +4,11 @@ sequence of sample dicts over the committed parts, with the scenes' ground truth
 Each part is read through its :class:`~rasterkit.store.parts.PartReader` (rasters by
 the direct shard decoder, or zarr). Loaders that move compressed rasters between
 processes and decode them elsewhere use :meth:`Store.compressed_rasters`.
+
+Opening checks the committed parts against the root attributes and each part checks
+its files before its first read (:mod:`rasterkit.store.checks`): a damaged store
+raises :class:`~rasterkit.store.checks.DamagedStoreError` instead of reading as a
+smaller one or returning fill values.
 """
 
 from __future__ import annotations
@@ -17,7 +22,9 @@ from typing import Any
 import numpy as np
 
 from rasterkit.errors import StoreError
+from rasterkit.store.checks import check_parts
 from rasterkit.store.format import (
+    DEFAULT_SHARD_SAMPLES,
     N_AGENT_SLOTS,
     SCENE_CHUNK,
     SCHEMA,
@@ -58,7 +65,9 @@ class Store:
     def __init__(self, path_or_url: str | os.PathLike[str], *, fast: bool = True):
         self._loc = Location(path_or_url)
         self._attrs = read_root_attrs(self._loc)
-        self._init(committed_parts(self._loc), fast)
+        parts = committed_parts(self._loc)
+        check_parts(self._loc, self._attrs, parts)
+        self._init(parts, fast)
 
     def _init(self, parts: list[PartInfo], fast: bool) -> None:
         self._parts = parts
@@ -209,7 +218,14 @@ class Store:
         self._check_pid()
         reader = self._readers.get(p)
         if reader is None:
-            reader = PartReader(self._loc, self._fds, self._parts[p], self._fast)
+            reader = PartReader(
+                self._loc,
+                self._fds,
+                self._parts[p],
+                self._fast,
+                int(self._attrs.get("shard_samples", DEFAULT_SHARD_SAMPLES)),
+                self._shape,
+            )
             self._readers[p] = reader
         return reader
 
@@ -451,13 +467,20 @@ class CompressedRasters:
         if blob is None:
             out[...] = shards.fill_value
         else:
-            shards.decode_into(blob, out)
+            shards.decode_into(blob, out)  # StoreError if it does not decode
 
 
 def open_store(path_or_url: str | os.PathLike[str], *, fast: bool = True) -> Store:
     """Open a converted store for reading (local path, ``file://`` or any fsspec URL).
 
-    Only committed parts are visible. ``fast=False`` reads rasters through zarr
-    indexing instead of the direct shard decoder (for comparison).
+    Only committed parts are visible. A finalized store whose committed parts differ
+    from the ``parts`` its root attributes recorded (a part missing, unrecorded or of
+    other counts) or whose ``totals`` disagree raises
+    :class:`~rasterkit.store.checks.DamagedStoreError` naming the parts and the
+    repair; a store not finalized yet opens with its committed parts and an
+    :class:`~rasterkit.store.checks.UnfinalizedStoreWarning`. A part whose files are
+    missing, or that does not decode, raises ``DamagedStoreError`` when it is read.
+    ``fast=False`` reads rasters through zarr indexing instead of the direct shard
+    decoder (for comparison).
     """
     return Store(path_or_url, fast=fast)

@@ -5,7 +5,7 @@ of a shard. :class:`ShardedRaster` reads a raster array's ``zarr.json`` and, for
 layouts rasterkit writes (and close variants: see docs/store-format.md, "Reading"),
 knows where each sample's inner chunk lies in its shard file and decodes it with
 numcodecs straight into the caller's buffer. It does no I/O itself: the reader
-(:mod:`rasterkit.store.rasters`) fetches the bytes. Arrays it cannot decode raise
+(:mod:`rasterkit.store.parts`) fetches the bytes. Arrays it cannot decode raise
 :class:`Unsupported`, and the reader falls back to zarr for them.
 """
 
@@ -118,12 +118,18 @@ class ShardedRaster:
         return np.frombuffer(body, dtype=self.index_dtype).reshape(self.per_shard, 2).astype("<u8")
 
     def decode_into(self, blob: bytes, out: np.ndarray) -> None:
-        """Decode one inner chunk into ``out`` (one sample), its checksum verified."""
+        """Decode one inner chunk into ``out`` (one sample), its checksum verified;
+        :class:`StoreError` if it does not decode."""
         if self.chunk_crc:
             if google_crc32c.value(blob[:-4]) != int.from_bytes(blob[-4:], "little"):
                 raise StoreError("raster chunk checksum mismatch (corrupt shard)")
             blob = blob[:-4]
-        self.decode(blob, out)
+        try:
+            self.decode(blob, out)
+        except Exception as exc:  # numcodecs says RuntimeError or ValueError
+            raise StoreError(
+                f"raster chunk does not decode (corrupt shard): {type(exc).__name__}: {exc}"
+            ) from exc
 
 
 def _shard_key_function(meta: Mapping[str, Any], prefix: str, ndim: int) -> Callable[[int], str]:

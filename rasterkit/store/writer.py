@@ -55,6 +55,7 @@ from rasterkit.store.format import (
     zarr_compressors,
 )
 from rasterkit.store.location import Location
+from rasterkit.store.verify import MANIFEST_KEY, build_manifest, manifest_entry
 
 __all__ = ["PartWriter", "StoreWriter", "create_store", "write_part"]
 
@@ -428,6 +429,8 @@ class PartWriter:
         self._encoder = chunk_encoder(self._codec)
         self._chunks: list[bytes] = []
         self._n_shards = 0
+        #: "<size> <crc32c>" of every raster shard written, by key within the part.
+        self._shard_entries: dict[str, str] = {}
         self._small: dict[str, list[np.ndarray]] = {k: [] for k in SMALL_SAMPLE_FIELDS}
         self._scenes: dict[str, list[np.ndarray]] = {k: [] for k in SCENE_FIELDS}
         self.n_samples = 0
@@ -503,8 +506,10 @@ class PartWriter:
         index[: len(sizes), 1] = sizes
         blob = index.tobytes()
         crc = google_crc32c.value(blob).to_bytes(4, "little")
-        key = f"{self._key}/raster/c/{self._n_shards}/0/0/0"
-        self._loc.write(key, b"".join([*self._chunks, blob, crc]))
+        key = f"raster/c/{self._n_shards}/0/0/0"
+        data = b"".join([*self._chunks, blob, crc])
+        self._shard_entries[key] = manifest_entry(data)
+        self._loc.write(f"{self._key}/{key}", data)
         self._n_shards += 1
         self._chunks = []
 
@@ -545,11 +550,13 @@ class PartWriter:
 
     def _metadata_and_small_arrays(self) -> dict[str, bytes]:
         """Every file of the part but the raster shards, by key (``zarr.json`` is the
-        part group's, with ``complete: true``).
+        part group's, with ``complete: true`` and the part's manifest).
 
         zarr builds them in memory (the part group with its final attributes, the
         raster array's metadata, every small array); they are then written in one
-        batch, which costs a fraction of zarr's one round trip per file.
+        batch, which costs a fraction of zarr's one round trip per file. The manifest
+        (size and crc32c of every other file of the part, see
+        :mod:`rasterkit.store.verify`) is computed from these bytes and the shards'.
         """
         files: dict[str, Any] = {}
         group = zarr.create_group(
@@ -599,6 +606,8 @@ class PartWriter:
             )
             if data.shape[0]:
                 arr[:] = data
+        entries = {k: manifest_entry(v.to_bytes()) for k, v in files.items() if k != "zarr.json"}
+        group.attrs.update({MANIFEST_KEY: build_manifest({**self._shard_entries, **entries})})
         return {k: v.to_bytes() for k, v in files.items()}
 
     def _rename_into_place(self) -> None:

@@ -27,6 +27,9 @@ from rasterkit.errors import StoreError
 from rasterkit.store import format as rk_format
 from rasterkit.store import location as rk_location
 
+#: Most stores here are never finalized; opening one warns (tested in test_store_damage.py).
+pytestmark = pytest.mark.filterwarnings("ignore::rasterkit.store.UnfinalizedStoreWarning")
+
 REPO = Path(__file__).resolve().parents[2]
 C, H, W = 25, 20, 16  # small rasters keep the tests fast; W != H catches axis mix-ups
 SHARD = 8  # small shards: several shards per part and a partial last shard

@@ -7,7 +7,11 @@ The digest covers every data file (path and bytes) and every ``zarr.json`` (cano
 JSON, wall-clock times masked, absolute paths cut to their base names). It leaves out
 the commit markers of format 1 (``_COMPLETE``; a part's own ``zarr.json`` is its marker
 now) and takes the root's layer list apart, because the reference preset's map layer
-has its own name since (see docs/user-guide.md, "Older stores").
+has its own name since (see docs/user-guide.md, "Older stores"). It also leaves out
+exactly one attribute that the golden stores predate: ``manifest`` in each part
+group's ``zarr.json`` (``parts/<name>/zarr.json``; the size and crc32c of the part's
+other files, see docs/store-format.md), whose content follows from the data files
+that the "data" digest covers; every other attribute and file is digested as before.
 """
 
 from __future__ import annotations
@@ -30,6 +34,8 @@ GOLDEN = json.loads((Path(__file__).parent / "data" / "store_digests.json").read
 _TIMES = {"created", "modified", "finalized", "written"}
 #: Files that are not part of the data or its description: the commit markers.
 _MARKERS = {"_COMPLETE"}
+#: The part attribute newer than the golden digests (checksums of the part's files).
+_PART_MANIFEST = "manifest"
 
 
 def _mask(value: Any, key: str = "") -> Any:
@@ -47,7 +53,8 @@ def _mask(value: Any, key: str = "") -> Any:
 def store_digest(path: str | os.PathLike[str]) -> dict[str, str]:
     """sha256 of the store's data files (path and bytes), of its metadata (every
     zarr.json, canonical JSON with times masked and absolute paths cut to their
-    base names, the root's layer list apart) and of the root's layer list."""
+    base names, the root's layer list apart, the parts' ``manifest`` left out) and
+    of the root's layer list."""
     root = Path(path)
     data, meta = hashlib.sha256(), hashlib.sha256()
     layers = None
@@ -59,6 +66,8 @@ def store_digest(path: str | os.PathLike[str]) -> dict[str, str]:
             doc = _mask(json.loads(file.read_bytes()))
             if rel == "zarr.json":
                 layers = doc["attributes"]["raster"].pop("layers")
+            elif _is_part_group(rel):
+                doc["attributes"].pop(_PART_MANIFEST)
             meta.update(rel.encode() + b"\0" + json.dumps(doc, sort_keys=True).encode() + b"\0")
         else:
             data.update(rel.encode() + b"\0" + file.read_bytes() + b"\0")
@@ -67,6 +76,12 @@ def store_digest(path: str | os.PathLike[str]) -> dict[str, str]:
         "meta": meta.hexdigest(),
         "layers": hashlib.sha256(json.dumps(layers, sort_keys=True).encode()).hexdigest(),
     }
+
+
+def _is_part_group(rel: str) -> bool:
+    """Whether ``rel`` is a part group's metadata, ``parts/<name>/zarr.json``."""
+    bits = rel.split("/")
+    return len(bits) == 3 and bits[0] == "parts" and bits[2] == "zarr.json"
 
 
 def _convert(inputs: list[str], out: Path, preset: str, selection: str) -> dict[str, Any]:
