@@ -4,8 +4,12 @@ stores."""
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import logging
+import os
+import shlex
+import signal
 import sys
 import tempfile
 import warnings
@@ -14,12 +18,28 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import click
+#: Whether this module runs as the ``rasterkit`` program (not imported by other code).
+_AS_PROGRAM = Path(sys.argv[0]).stem == "rasterkit"
+#: Ctrl-C while the program starts (the imports below take seconds) must not print a
+#: traceback: until a command decides, SIGINT is only noted here. ``convert`` then stops
+#: at its first check; the other commands exit at once (:func:`_end_startup_sigint`).
+_STARTUP_SIGINTS: list[int] = []
 
-from rasterkit.errors import RasterkitError
-from rasterkit.executors import single_thread_environment
-from rasterkit_cli.common import CONTEXT
-from rasterkit_cli.options import config_options
+
+def _startup_sigint(signum: int, frame: Any) -> None:
+    _STARTUP_SIGINTS.append(signum)
+
+
+if _AS_PROGRAM:
+    with contextlib.suppress(ValueError):  # not in the main thread
+        signal.signal(signal.SIGINT, _startup_sigint)
+
+import click  # noqa: E402
+
+from rasterkit.errors import RasterkitError  # noqa: E402
+from rasterkit.executors import StopRequest, single_thread_environment  # noqa: E402
+from rasterkit_cli.common import CONTEXT  # noqa: E402
+from rasterkit_cli.options import config_options  # noqa: E402
 
 if TYPE_CHECKING:
     from rasterkit.convert import ConvertSummary, ShardResult
@@ -42,6 +62,19 @@ from rasterkit.presets import ParamSyntaxError, SpecOptions  # noqa: E402
 @click.version_option(package_name="rasterkit")
 def main() -> None:
     """Rasterize the Waymo Open Motion Dataset for MotionCNN into chunked zarr stores."""
+    _end_startup_sigint()
+
+
+def _end_startup_sigint() -> None:
+    """Give Ctrl-C back its ``KeyboardInterrupt`` for every command but ``convert``
+    (which stops cleanly on it); exit now if it came while the program started."""
+    ctx = click.get_current_context()
+    if ctx.invoked_subcommand == "convert" or signal.getsignal(signal.SIGINT) != _startup_sigint:
+        return
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    if _STARTUP_SIGINTS:
+        click.echo("interrupted", err=True)
+        ctx.exit(130)
 
 
 class _Progress:
@@ -138,16 +171,22 @@ def convert(
     input shard is one unit of work; each becomes visible in the store only once
     complete, so an interrupted run continues with --resume.
     """
+    from rasterkit.convert import ConversionInterrupted, default_workers
     from rasterkit.convert import convert as run_convert
-    from rasterkit.convert import default_workers
+    from rasterkit.executors import stop_on_sigint
     from rasterkit.womd import resolve_inputs
 
     if overwrite and resume:
         raise click.UsageError("--overwrite and --resume exclude each other")
     inputs, output = _inputs_and_output(paths, example, workers, scheduler, scheduler_file)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    stop = StopRequest()
+    interrupted: int | None = None  # parts committed, once interrupted
     with contextlib.ExitStack() as stack:
         try:
+            stack.enter_context(stop_on_sigint(stop))  # Ctrl-C: stop cleanly
+            for signum in _STARTUP_SIGINTS:  # Ctrl-C while the program started
+                stop.set(signum)
             convert_options = ConvertOptions(spec=_spec(preset, layers, params), **options)
             executor = None
             if scheduler or scheduler_file:
@@ -167,13 +206,79 @@ def convert(
                 resume=resume,
                 on_progress=progress.event,
                 on_shard=progress.shard,
+                stop=stop,
+                command=shlex.join(["rasterkit", *sys.argv[1:]]) if _AS_PROGRAM else None,
             )
+        except ConversionInterrupted as exc:
+            interrupted = exc.committed
+        except KeyboardInterrupt:  # before or after the conversion proper
+            interrupted = _committed_parts(output)
         except (RasterkitError, ValueError) as exc:
             raise click.ClickException(str(exc)) from None
         except OSError as exc:  # e.g. the output is not writable, or its credentials fail
-            raise click.ClickException(f"{output}: {type(exc).__name__}: {exc}") from None
+            raise click.ClickException(_os_error_message(exc, output)) from None
+    if interrupted is not None:
+        click.echo(f"interrupted; {interrupted} parts committed, resume with --resume", err=True)
+        raise click.exceptions.Exit(130)
     if not quiet:
         _print_summary(summary)
+
+
+def _committed_parts(output: str) -> int:
+    """How many parts of the store ``output`` are committed (0 if it cannot be read)."""
+    from rasterkit.store.format import committed_parts
+    from rasterkit.store.location import Location
+
+    try:
+        return len(committed_parts(Location(output)))
+    except (OSError, RasterkitError, ValueError):
+        return 0
+
+
+#: What an OS error on the output means, in this command's words.
+_OS_CAUSES = {
+    errno.EACCES: "permission denied",
+    errno.EPERM: "permission denied",
+    errno.EROFS: "the file system is read-only",
+    errno.ENOSPC: "no space left on the device",
+    getattr(errno, "EDQUOT", errno.ENOSPC): "the disk quota is exceeded",
+}
+
+
+def _file_in_the_way(path: str) -> str | None:
+    """The nearest existing ancestor-or-self of ``path`` that is not a directory."""
+    p = Path(path).absolute()
+    for candidate in (p, *p.parents):
+        if candidate.exists() or candidate.is_symlink():
+            return None if candidate.is_dir() else str(candidate)
+    return None
+
+
+def _about_output(path: str, output: str) -> bool:
+    """Whether ``path`` is the output, in it, beside it (its lock) or above it."""
+    if "://" in output and not output.startswith("file://"):
+        return output.split("://", 1)[1].rstrip("/") in path
+    out = str(Path(output.removeprefix("file://")).expanduser().absolute())
+    p = str(Path(path).expanduser().absolute())
+    return p.startswith(out) or out.startswith(p.rstrip(os.sep) + os.sep)
+
+
+def _os_error_message(exc: OSError, output: str) -> str:
+    """One line for an OS error of ``convert``: which path, and why, without errno."""
+    path = os.fspath(exc.filename) if exc.filename else output
+    if not _about_output(path, output):
+        return f"{path}: {exc.strerror or f'{type(exc).__name__}: {exc}'}"
+    blocking = _file_in_the_way(path) if "://" not in output else None
+    if exc.errno in (errno.EEXIST, errno.ENOTDIR) and blocking is not None:
+        return (
+            f"cannot write {output}: {blocking} is a file, not a directory "
+            "(move it away or choose another output)"
+        )
+    cause = _OS_CAUSES.get(exc.errno or -1) or exc.strerror or f"{type(exc).__name__}: {exc}"
+    message = f"cannot write {output}: {cause} ({path})"
+    if exc.errno in (errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC)):
+        message += "; free some space, then rerun with --resume"
+    return message
 
 
 def _inputs_and_output(

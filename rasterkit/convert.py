@@ -8,6 +8,10 @@ resumed run already has, and records each committed part with its provenance in
 the store's attributes, so an interrupted run resumes where it stopped and ends
 with the same store as an uninterrupted one.
 
+Shards hold tf.Example or Scenario records (``input_format``; ``auto`` detects each
+shard's format on its first record and holds the shard to it:
+:class:`~rasterkit.womd.formats.ShardFormat`); both parse into the same scene.
+
 Bad input (see docs/user-guide.md):
 
 ========================================  ===========================================
@@ -15,9 +19,10 @@ problem                                   what happens
 ========================================  ===========================================
 broken framing (CRC, truncation)          the shard fails, naming shard and record;
                                           its part is not written
-bad record (not an Example, missing       fails the shard by default; with
-feature, wrong length, NaN/inf)           ``skip_bad_records`` it is skipped and
-                                          counted by reason
+bad record (not an Example or Scenario,   fails the shard by default; with
+of the other format than its shard's,     ``skip_bad_records`` it is skipped and
+missing feature or field, wrong length,   counted by reason
+NaN/inf)
 empty roadgraph                           not an error: the map channels stay empty
 scene with no agent to predict            skipped and counted
 selected agent invalid at current step    skipped and counted
@@ -26,6 +31,8 @@ selected agent invalid at current step    skipped and counted
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import logging
 import os
 import resource
@@ -39,7 +46,13 @@ import fsspec
 import numpy as np
 
 from rasterkit.errors import CorruptRecordError, RasterkitError, RecordError, StoreError
-from rasterkit.executors import Executor, local_executor
+from rasterkit.executors import (
+    Executor,
+    StopRequest,
+    check_coordinator,
+    local_executor,
+    stop_on_sigint,
+)
 from rasterkit.options import DeclaredOption, declared_options, option
 from rasterkit.presets import RasterSpec
 from rasterkit.rasterize import Rasterizer
@@ -53,7 +66,12 @@ from rasterkit.store import (
     create_store,
 )
 from rasterkit.store import part_name as make_part_name
-from rasterkit.womd import iter_records, parse_scene, resolve_inputs
+from rasterkit.store.format import committed_parts
+from rasterkit.store.location import Location
+from rasterkit.store.lock import StoreLock
+from rasterkit.womd import iter_records, resolve_inputs
+from rasterkit.womd.features import ROADGRAPH_SAMPLES
+from rasterkit.womd.formats import INPUT_FORMATS, ShardFormat
 
 log = logging.getLogger("rasterkit.convert")
 
@@ -84,9 +102,17 @@ class ConvertOptions:
     )
     version: str | None = option(
         None,
-        help="WOMD version of the inputs [detected per record].",
+        help="WOMD version of the inputs: of tf.Example records, their roadgraph size "
+        "[detected per record]; of Scenario records, the conversion rules [1.2].",
         flag="womd-version",
-        choices=("1.0", "1.1", "1.2"),
+        choices=tuple(ROADGRAPH_SAMPLES),
+        resumable=False,
+    )
+    input_format: str = option(
+        "auto",
+        help="Record format of the input shards: tf_example, scenario, or auto "
+        "(detected per shard on its first record) [auto].",
+        choices=INPUT_FORMATS,
         resumable=False,
     )
     skip_bad_records: bool = option(
@@ -117,9 +143,15 @@ class ConvertOptions:
         return declared_options(cls, exclude=("spec",))
 
     def store_options(self) -> dict[str, Any]:
-        """The options recorded in the store (everything but the spec, stored apart)."""
+        """The options recorded in the store (everything but the spec, stored apart).
+
+        ``input_format`` only where it is not ``"auto"``: stores of the default run are
+        recorded as before the option existed (and such older stores resume); the
+        format each shard had is in its source's provenance (:class:`ShardResult`)."""
         d = asdict(self)
         d.pop("spec")
+        if d["input_format"] == "auto":
+            del d["input_format"]
         return d
 
 
@@ -158,6 +190,8 @@ class ShardResult:
     bytes_written: int = 0
     source_bytes: int | None = None
     peak_rss_mb: float = 0.0
+    #: The shard's record format, where it is recorded (:meth:`ShardFormat.provenance`).
+    input: dict[str, str] = field(default_factory=dict)
 
     def source_info(self) -> dict[str, Any]:
         """The provenance recorded for this shard in the store's attributes."""
@@ -167,6 +201,7 @@ class ShardResult:
             "records": self.records,
             "samples": self.samples,
             "skipped": self.skipped,
+            **self.input,
         }
 
 
@@ -223,6 +258,7 @@ def convert_shard(task: ShardTask, report: Callable[[dict], None] | None = None)
         result.skipped = dict(sorted(skipped.items()))
         result.source_bytes = _source_size(task.source)
         t0 = time.perf_counter()
+        check_coordinator()  # a worker whose coordinator is gone does not commit
         summary = writer.commit({"source_info": result.source_info()})
         seconds["write"] += time.perf_counter() - t0
     progress.flush(final=True)
@@ -247,6 +283,7 @@ def _convert_records(
     ``result``, stage times to ``seconds``. Returns the skip reasons, counted."""
     rasterizer = Rasterizer(options.spec)
     skipped: Counter = Counter()
+    shard = ShardFormat(options.input_format, version=options.version, source=task.source)
     records = iter_records(task.source)
     while True:
         t0 = time.perf_counter()
@@ -260,7 +297,7 @@ def _convert_records(
             break
         result.records += 1
         progress.add(records=1)
-        scene = _parse_or_skip(raw, task.source, index, options, skipped, result.warnings)
+        scene = _parse_or_skip(raw, task.source, index, options, skipped, result.warnings, shard)
         if scene is None:
             continue
         t2 = time.perf_counter()
@@ -279,6 +316,7 @@ def _convert_records(
             progress.add(samples=n)
         seconds["write"] += time.perf_counter() - t3
         progress.maybe_report()
+    result.input = shard.provenance()
     return skipped
 
 
@@ -289,12 +327,17 @@ def _parse_or_skip(
     options: ConvertOptions,
     skipped: Counter,
     warnings: list[str],
+    shard: ShardFormat | None = None,
 ) -> Scene | None:
     """The record's scene; None for a bad record skipped by ``skip_bad_records`` (counted
     in ``skipped``, the first 20 messages kept in ``warnings``). Broken framing always
-    raises."""
+    raises. ``shard`` holds the shard's record format from record to record (see
+    :class:`~rasterkit.womd.formats.ShardFormat`); without it the record is read in
+    ``options.input_format`` on its own (``auto``: detected)."""
+    if shard is None:
+        shard = ShardFormat(options.input_format, version=options.version, source=source)
     try:
-        return parse_scene(raw, source=source, index=index, version=options.version)
+        return shard.parse(raw, index)
     except CorruptRecordError:
         raise
     except RecordError as exc:
@@ -357,6 +400,23 @@ class ConvertSummary:
         return out
 
 
+class ConversionInterrupted(KeyboardInterrupt):
+    """A conversion stopped early on request (``stop``; Ctrl-C by default).
+
+    The parts committed before the stop stay (``committed`` of ``shards``), tasks that
+    were running removed what they had written, and nothing else was written; rerun
+    with ``resume=True`` to finish. A ``KeyboardInterrupt``, so that code which handles
+    Ctrl-C handles this too. ``signum`` is the signal that asked, if one did.
+    """
+
+    def __init__(self, store: str, committed: int, shards: int, signum: int | None = None):
+        super().__init__(f"{store}: interrupted; {committed} of {shards} parts committed")
+        self.store = store
+        self.committed = committed
+        self.shards = shards
+        self.signum = signum
+
+
 def convert(
     inputs: Sequence[str],
     output: str,
@@ -368,6 +428,8 @@ def convert(
     resume: bool = False,
     on_progress: Callable[[dict], None] | None = None,
     on_shard: Callable[[ShardResult | None, ConvertSummary], None] | None = None,
+    stop: StopRequest | None = None,
+    command: str | None = None,
 ) -> ConvertSummary:
     """Convert ``inputs`` (paths, globs, directories, URLs) into the store ``output``.
 
@@ -376,22 +438,69 @@ def convert(
     options must be those of the original run. Raises :class:`ShardError` after
     the other shards finish if any shard failed (committed parts stay, so the run
     can be resumed once the input is fixed or skipped).
+
+    One conversion writes a store at a time: ``output`` is locked
+    (:class:`~rasterkit.store.lock.StoreLock`, naming this run by ``command``,
+    default ``sys.argv``) before anything is deleted or written, and a second
+    conversion raises :class:`~rasterkit.store.lock.StoreLockedError`. ``stop`` ends
+    the run early (by default Ctrl-C does, while this runs in the main thread): no new
+    shard starts, running shards are stopped without committing, and
+    :class:`ConversionInterrupted` is raised. An OS error on the output (disk full,
+    read-only, permission denied) stops the run the same way and is raised itself.
     """
     sources = resolve_inputs(list(inputs))
-    writer = _open_output(output, sources, options, overwrite=overwrite, resume=resume)
-    summary = ConvertSummary(store=writer.url, shards=len(sources))
-    tasks = _pending_tasks(sources, writer, options, summary)
-    executor = executor or local_executor(workers)
-    log.info(
-        "converting %d shards (%d already done) on %s",
-        len(tasks),
-        summary.shards_resumed,
-        executor,
-    )
-    t0 = time.perf_counter()
-    for task, outcome in executor.run(convert_shard, tasks, on_progress or (lambda e: None)):
+    with contextlib.ExitStack() as stack:
+        if stop is None:
+            stop = stack.enter_context(stop_on_sigint())
+        _stop_point(stop, output, len(sources))
+        stack.enter_context(StoreLock(output, command=command))
+        writer = _open_output(output, sources, options, overwrite=overwrite, resume=resume)
+        _stop_point(stop, output, len(sources))
+        summary = ConvertSummary(store=writer.url, shards=len(sources))
+        tasks = _pending_tasks(sources, writer, options, summary)
+        executor = executor or local_executor(workers)
+        log.info(
+            "converting %d shards (%d already done) on %s",
+            len(tasks),
+            summary.shards_resumed,
+            executor,
+        )
+        t0 = time.perf_counter()
+        _run_tasks(executor, tasks, writer, summary, on_progress, on_shard, stop)
+        summary.seconds = time.perf_counter() - t0
+        _stop_point(stop, output, len(sources))
+        if summary.failures:
+            raise ShardError(
+                f"{len(summary.failures)} of {len(tasks)} shards failed:\n  "
+                + "\n  ".join(summary.failures)
+                + "\nThe other shards are committed; fix or skip the input, then rerun with "
+                "--resume."
+            )
+        writer.finalize()
+        _stop_point(stop, output, len(sources))
+    return summary
+
+
+def _run_tasks(
+    executor: Executor,
+    tasks: list[ShardTask],
+    writer: StoreWriter,
+    summary: ConvertSummary,
+    on_progress: Callable[[dict], None] | None,
+    on_shard: Callable[[ShardResult | None, ConvertSummary], None] | None,
+    stop: StopRequest,
+) -> None:
+    """Run ``tasks`` on ``executor``, recording each committed part in the store and in
+    ``summary``. The first OS error on the output stops the run (through ``stop``) and
+    is raised once the running tasks have ended."""
+    output_error: OSError | None = None
+    outcomes = executor.run(convert_shard, tasks, on_progress or _no_progress, stop=stop)
+    for task, outcome in outcomes:
         result: ShardResult | None = None
         if isinstance(outcome, BaseException):
+            if output_error is None and _is_output_error(outcome, writer.url):
+                output_error = outcome
+                stop.set()
             summary.failures.append(_describe_failure(task, outcome))
         else:
             result = outcome
@@ -399,15 +508,46 @@ def convert(
             summary.add(result)
         if on_shard is not None:
             on_shard(result, summary)
-    summary.seconds = time.perf_counter() - t0
-    if summary.failures:
-        raise ShardError(
-            f"{len(summary.failures)} of {len(tasks)} shards failed:\n  "
-            + "\n  ".join(summary.failures)
-            + "\nThe other shards are committed; fix or skip the input, then rerun with --resume."
-        )
-    writer.finalize()
-    return summary
+    if output_error is not None:
+        raise output_error
+
+
+def _no_progress(event: dict) -> None:
+    pass
+
+
+#: errno values of an OS error that is about the output, not one shard: every other
+#: shard would fail the same way, so the run stops at the first.
+_OUTPUT_ERRNOS = {
+    errno.ENOSPC,
+    errno.EROFS,
+    errno.EACCES,
+    errno.EPERM,
+    getattr(errno, "EDQUOT", errno.ENOSPC),
+}
+
+
+def _is_output_error(exc: BaseException, store_url: str) -> bool:
+    """Whether ``exc`` (a shard's failure) is an OS error on the store ``store_url``."""
+    if not isinstance(exc, OSError) or exc.errno not in _OUTPUT_ERRNOS or not exc.filename:
+        return False
+    name = os.fspath(exc.filename)
+    loc = Location(store_url)
+    if loc.local:
+        return os.path.abspath(name).startswith(loc.root)
+    return loc.root in str(name)
+
+
+def _stop_point(stop: StopRequest, output: str, shards: int) -> None:
+    """Raise :class:`ConversionInterrupted` if ``stop`` is set (called where the store
+    is consistent), counting the parts committed on storage."""
+    if not stop.is_set():
+        return
+    try:
+        committed = len(committed_parts(Location(output)))
+    except (OSError, RasterkitError, ValueError):
+        committed = 0
+    raise ConversionInterrupted(output, committed, shards, stop.signum)
 
 
 def _open_output(

@@ -24,6 +24,13 @@ reported is taken back (an event with negated counts), and when a task finishes 
 part of its counts whose events did not arrive yet is sent, so the totals that
 reach ``on_progress`` equal those of a run without failures.
 
+Stopping (``stop``, e.g. Ctrl-C) cancels the run's futures. A task that is executing
+sees that its worker marked it cancelled at its next report or right before it commits
+(:func:`~rasterkit.executors.check_coordinator`) and ends without committing; the run
+waits for those tasks to end before the client (and a local cluster) closes. When the
+client itself dies, the scheduler cancels its tasks the same way, so they do not commit
+either, and the worker processes of a ``local:N`` cluster exit with it.
+
 Dask is optional: ``pip install 'rasterkit[dask]'``.
 """
 
@@ -34,15 +41,25 @@ import importlib
 import os
 import queue as queue_mod
 import re
+import time
 import uuid
 from collections import Counter
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from types import ModuleType
 from typing import Any
 
 from rasterkit.errors import RasterkitError
-from rasterkit.executors import Executor, ProgressFn, TaskFn
+from rasterkit.executors import (
+    STOP_GRACE_SECONDS,
+    Executor,
+    ProgressFn,
+    StopRequest,
+    TaskFn,
+    TaskStopped,
+    check_coordinator,
+    task_guard,
+)
 
 __all__ = ["DaskExecutor", "DaskNotInstalledError"]
 
@@ -108,6 +125,7 @@ class _TopicReporter:
             from distributed import get_worker
 
             get_worker().log_event(self.topic, msg)
+        check_coordinator()  # cancelled (the run stopped, or its client went away): stop
 
 
 @dataclass
@@ -136,18 +154,72 @@ def _import_modules(names: tuple[str, ...]) -> None:
         importlib.import_module(name)
 
 
+def _cancelled_check() -> Callable[[], bool]:
+    """A check that says whether the Dask task running in this thread was cancelled: its
+    run was stopped, or its client (the coordinator) went away, and the scheduler
+    released it. Always False outside a Dask worker."""
+    try:
+        from distributed import get_worker
+
+        worker = get_worker()
+        key = worker.get_current_task()
+    except (ImportError, ValueError):
+        return lambda: False
+
+    def cancelled() -> bool:
+        try:
+            ts = worker.state.tasks.get(key)
+        except AttributeError:  # another version of distributed: cannot tell
+            return False
+        return ts is None or ts.state == "cancelled"
+
+    return cancelled
+
+
 def _run_attempt(fn: TaskFn, task: Any, topic: str, index: int) -> _Attempt:
     """One attempt of ``fn(task, report)`` on a Dask worker (a module-level function,
-    so that it pickles by reference)."""
+    so that it pickles by reference). A cancelled attempt stops at its next report or
+    before it commits (:func:`~rasterkit.executors.check_coordinator`)."""
     reporter = _TopicReporter(topic, index, uuid.uuid4().hex)
     out = _Attempt(index=index, attempt=reporter.attempt)
     try:
-        out.result = fn(task, reporter)
+        with task_guard(_cancelled_check()):
+            out.result = fn(task, reporter)
     except RasterkitError as exc:
+        out.failure = exc
+    except TaskStopped as exc:  # nobody waits for this result any more
         out.failure = exc
     out.totals = dict(reporter.totals)
     out.labels = dict(reporter.labels)
     return out
+
+
+def _running_attempts(run_id: str, dask_worker: Any = None) -> list[str]:
+    """The keys of this run's tasks still executing on ``dask_worker`` (cancelled ones
+    included: a thread cannot be stopped, the task ends at its next report)."""
+    states = ("executing", "cancelled", "long-running")
+    try:
+        tasks = dask_worker.state.tasks.values()
+    except AttributeError:  # another version of distributed: cannot tell
+        return []
+    return [
+        str(ts.key) for ts in tasks if ts.state in states and str(ts.key).endswith(f"-{run_id}")
+    ]
+
+
+def _wait_for_cancelled(client: Any, run_id: str, urgent: bool) -> None:
+    """Wait (up to :data:`~rasterkit.executors.STOP_GRACE_SECONDS`, not at all if
+    ``urgent``) until the cancelled tasks of run ``run_id`` that were executing have
+    ended, so that they remove what they wrote before the cluster goes away."""
+    deadline = time.monotonic() + (0.0 if urgent else STOP_GRACE_SECONDS)
+    while time.monotonic() < deadline:
+        try:
+            running = client.run(_running_attempts, run_id)
+        except Exception:  # the cluster is going away: nothing more to wait for
+            return
+        if not any(running.values()):
+            return
+        time.sleep(POLL_SECONDS)
 
 
 # ------------------------------------------------------------------ client side
@@ -289,12 +361,18 @@ class DaskExecutor(Executor):
             yield client
 
     def run(
-        self, fn: TaskFn, tasks: Iterable[Any], on_progress: ProgressFn
+        self,
+        fn: TaskFn,
+        tasks: Iterable[Any],
+        on_progress: ProgressFn,
+        stop: StopRequest | None = None,
     ) -> Iterator[tuple[Any, Any]]:
         """Submit ``fn(task, report)`` per task; yield ``(task, outcome)`` as each ends.
 
         The outcome is the task's result, or the exception it raised (after Dask's
-        retries), or ``KilledWorker`` if its workers kept dying.
+        retries), or ``KilledWorker`` if its workers kept dying. Once ``stop`` is set
+        the remaining tasks are cancelled and the run ends; a cancelled task that is
+        running stops at its next report and does not commit.
         """
         tasks = list(tasks)
         if not tasks:
@@ -342,6 +420,8 @@ class DaskExecutor(Executor):
                     futures[fut.key] = (fut, task)
                 done = distributed.as_completed([f for f, _ in futures.values()], loop=client.loop)
                 while not done.is_empty():
+                    if stop is not None and stop.is_set():
+                        return  # the remaining futures are cancelled below
                     drain(POLL_SECONDS)
                     if not done.has_ready():
                         continue
@@ -352,6 +432,7 @@ class DaskExecutor(Executor):
             finally:
                 if futures:
                     client.cancel([f for f, _ in futures.values()])
+                    _wait_for_cancelled(client, run_id, urgent=stop is not None and stop.urgent)
                 with contextlib.suppress(Exception):
                     client.unsubscribe_topic(topic)
 

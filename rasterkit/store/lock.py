@@ -1,0 +1,393 @@
+"""One writer per store: the lock a conversion holds on its output while it runs.
+
+The lock is a small JSON file beside the store, ``OUTPUT.zarr.lock`` (not inside it:
+zarr-python warns about keys it does not know inside a group), naming the conversion
+that holds it: host, pid, start time, command, and a token of its own. A second
+conversion into the same output is refused with :class:`StoreLockedError`, whose
+message names the first.
+
+* Local paths: the file is locked with ``fcntl.flock``, which the kernel releases
+  when the holding process ends, however it ends; so the lock of a killed run never
+  blocks the next run, which takes it over (with a warning naming the dead run). The
+  holder removes the file when it is done.
+* Elsewhere (object stores, ``memory://``, local file systems without ``flock``) the
+  file is created only if absent (``O_EXCL`` locally; on object stores "absent, then
+  written, then read back", which is not atomic: two runs started at the same moment
+  may both go ahead). Its holder rewrites it every :data:`HEARTBEAT_SECONDS`. A lock is
+  stale, and taken over, if its holder is a dead process on this host or if it was not
+  refreshed for :data:`STALE_SECONDS` (a run on another host that died).
+
+For a store at the root of a bucket, where there is no "beside", the lock is the key
+``.rasterkit.lock`` inside the store.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime as _dt
+import errno
+import json
+import logging
+import os
+import shlex
+import socket
+import sys
+import threading
+import uuid
+from dataclasses import asdict, dataclass, replace
+from typing import Any
+
+from rasterkit.errors import StoreError
+from rasterkit.store.location import Location
+
+try:
+    import fcntl
+except ImportError:  # pragma: no cover - not on Windows
+    fcntl = None  # type: ignore[assignment]
+
+__all__ = ["LockInfo", "StoreLock", "StoreLockedError", "lock_path", "read_lock"]
+
+log = logging.getLogger("rasterkit.store.lock")
+
+#: Seconds between rewrites of a lock that the kernel does not hold (object stores).
+HEARTBEAT_SECONDS = 30.0
+#: Seconds without a rewrite after which such a lock is stale.
+STALE_SECONDS = 300.0
+
+#: At most this many characters of the holder's command line appear in messages.
+_COMMAND_SHOWN = 160
+#: flock errors that mean "this file system cannot lock": fall back to O_EXCL.
+_NO_FLOCK = {errno.ENOLCK, errno.EINVAL, getattr(errno, "EOPNOTSUPP", -1), errno.ENOTSUP}
+
+
+def _now() -> _dt.datetime:
+    return _dt.datetime.now(_dt.timezone.utc)
+
+
+def _iso(t: _dt.datetime) -> str:
+    return t.isoformat(timespec="seconds")
+
+
+@dataclass(frozen=True)
+class LockInfo:
+    """Who holds a store's lock: what the lock file says."""
+
+    host: str
+    pid: int
+    started: str
+    command: str
+    token: str
+    refreshed: str | None = None
+
+    @classmethod
+    def current(cls, command: str | None = None) -> LockInfo:
+        """This process, as a new lock's holder (``command`` defaults to ``sys.argv``)."""
+        return cls(
+            host=socket.gethostname(),
+            pid=os.getpid(),
+            started=_iso(_now()),
+            command=command if command is not None else shlex.join(sys.argv or ["python"]),
+            token=uuid.uuid4().hex,
+        )
+
+    @classmethod
+    def parse(cls, data: bytes | str) -> LockInfo | None:
+        """The lock described by ``data``; None if it is empty or not a lock."""
+        try:
+            d = json.loads(data)
+            return cls(
+                host=str(d["host"]),
+                pid=int(d["pid"]),
+                started=str(d["started"]),
+                command=str(d.get("command", "")),
+                token=str(d.get("token", "")),
+                refreshed=d.get("refreshed"),
+            )
+        except (ValueError, TypeError, KeyError):
+            return None
+
+    def to_bytes(self) -> bytes:
+        """The lock file's content."""
+        return (json.dumps(asdict(self), indent=1) + "\n").encode()
+
+    def describe(self) -> str:
+        """One line: pid, host, start time, command (its end cut if long)."""
+        command = self.command
+        if len(command) > _COMMAND_SHOWN:
+            command = command[: _COMMAND_SHOWN - 4].rstrip() + " ..."
+        return f"pid {self.pid} on {self.host}, started {self.started}: {command}"
+
+    def alive(self) -> bool | None:
+        """Whether the holder still runs: known only on its own host (None elsewhere)."""
+        if self.host != socket.gethostname():
+            return None
+        try:
+            os.kill(self.pid, 0)
+        except ProcessLookupError:
+            return False
+        except PermissionError:  # another user's process
+            return True
+        return True
+
+    def stale(self, now: _dt.datetime | None = None) -> bool:
+        """Whether a lock the kernel does not hold is left over: its holder is a dead
+        process on this host, or it was not refreshed for :data:`STALE_SECONDS`."""
+        alive = self.alive()
+        if alive is not None:
+            return not alive
+        try:
+            last = _dt.datetime.fromisoformat(self.refreshed or self.started)
+        except ValueError:
+            return True
+        return ((now or _now()) - last).total_seconds() > STALE_SECONDS
+
+
+class StoreLockedError(StoreError):
+    """The store is being written by another conversion (``holder``, if known)."""
+
+    def __init__(self, store: str, holder: LockInfo | None, path: str, kernel: bool) -> None:
+        self.store = store
+        self.holder = holder
+        self.path = path
+        who = holder.describe() if holder is not None else "one that is starting"
+        message = (
+            f"{store} is being written by another conversion ({who}); wait for it to "
+            "finish or stop it, then rerun"
+        )
+        if not kernel:
+            message += f" (if it is not running any more, remove the lock {path})"
+        super().__init__(message)
+
+
+def _is_bucket_root(path: str) -> bool:
+    return "/" not in path.strip("/")
+
+
+def lock_path(store_url: str | os.PathLike[str]) -> str:
+    """Where the lock of the store at ``store_url`` lives: a local path, or a path on
+    the store's fsspec file system."""
+    loc = Location(store_url)
+    if loc.local:
+        return loc.root.rstrip(os.sep) + ".lock"
+    if _is_bucket_root(loc.root):
+        return f"{loc.root.rstrip('/')}/.rasterkit.lock"
+    return loc.root.rstrip("/") + ".lock"
+
+
+def read_lock(store_url: str | os.PathLike[str]) -> LockInfo | None:
+    """What the lock file of the store says; None if there is none. (On a local path, a
+    file left by a run that was killed still reads; :class:`StoreLock` knows better.)"""
+    loc = Location(store_url)
+    path = lock_path(store_url)
+    try:
+        data = _read_local(path) if loc.local else loc.fs.cat_file(path)
+    except FileNotFoundError:
+        return None
+    return LockInfo.parse(data)
+
+
+def _read_local(path: str) -> bytes:
+    with open(path, "rb") as f:
+        return f.read()
+
+
+def _read_fd(fd: int) -> bytes:
+    os.lseek(fd, 0, os.SEEK_SET)
+    chunks = []
+    while chunk := os.read(fd, 65536):
+        chunks.append(chunk)
+    return b"".join(chunks)
+
+
+def _same_file(fd: int, path: str) -> bool:
+    """Whether ``path`` still names the file open as ``fd`` (a releasing run may have
+    removed it after we opened it)."""
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        return False
+    own = os.fstat(fd)
+    return (st.st_dev, st.st_ino) == (own.st_dev, own.st_ino)
+
+
+class _NoFlock(Exception):
+    """The file system cannot ``flock``."""
+
+
+class StoreLock:
+    """The lock of the store at ``store_url`` for this process (see the module).
+
+    Use as a context manager, or :meth:`acquire` / :meth:`release`. :meth:`acquire`
+    raises :class:`StoreLockedError` if another conversion holds it, ``OSError`` if the
+    lock cannot be written (e.g. the output's directory is read-only). ``taken_over`` is
+    the left-over lock of a dead run that this one replaced, if any.
+    """
+
+    def __init__(self, store_url: str | os.PathLike[str], *, command: str | None = None):
+        self.store = os.fspath(store_url)
+        self.info = LockInfo.current(command)
+        self.path = lock_path(store_url)
+        self.taken_over: LockInfo | None = None
+        self.kernel = False  # whether the kernel holds it (flock)
+        self._loc = Location(store_url)
+        self._fd: int | None = None
+        self._held = False
+        self._stop_beat = threading.Event()
+        self._beat: threading.Thread | None = None
+
+    def __enter__(self) -> StoreLock:
+        return self.acquire()
+
+    def __exit__(self, *exc: object) -> None:
+        self.release()
+
+    def acquire(self) -> StoreLock:
+        """Take the lock (see the class)."""
+        if self._held:
+            return self
+        if self._loc.local:
+            os.makedirs(os.path.dirname(self.path) or ".", exist_ok=True)
+            try:
+                if fcntl is None:
+                    raise _NoFlock
+                self._acquire_flock()
+            except _NoFlock:
+                self._acquire_exclusive(self._create_local, self._read_existing_local)
+        else:
+            self._acquire_exclusive(self._create_remote, self._read_existing_remote)
+        self._held = True
+        if self.taken_over is not None:
+            log.warning(
+                "%s: taking over the lock of a conversion that is not running any more (%s)",
+                self.store,
+                self.taken_over.describe(),
+            )
+        if not self.kernel:
+            self._start_heartbeat()
+        return self
+
+    def _acquire_flock(self) -> None:
+        while True:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = LockInfo.parse(_read_fd(fd))
+                os.close(fd)
+                raise StoreLockedError(self.store, holder, self.path, kernel=True) from None
+            except OSError as exc:
+                os.close(fd)
+                if exc.errno in _NO_FLOCK:
+                    raise _NoFlock from exc
+                raise
+            if not _same_file(fd, self.path):
+                os.close(fd)
+                continue
+            self.taken_over = LockInfo.parse(_read_fd(fd))  # left by a run that died
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, self.info.to_bytes(), 0)
+            os.fsync(fd)
+            self._fd = fd
+            self.kernel = True
+            return
+
+    def _acquire_exclusive(self, create: Any, read_existing: Any) -> None:
+        """Create the lock file unless a live lock exists; a stale one is replaced."""
+        for _ in range(3):
+            if create(self.info.to_bytes()):
+                return
+            holder = read_existing()
+            if holder is not None and not holder.stale():
+                raise StoreLockedError(self.store, holder, self.path, kernel=False)
+            self.taken_over = holder
+            self._remove_file()
+        raise StoreLockedError(self.store, None, self.path, kernel=False)
+
+    def _create_local(self, data: bytes) -> bool:
+        try:
+            fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        except FileExistsError:
+            return False
+        try:
+            os.write(fd, data)
+        finally:
+            os.close(fd)
+        return True
+
+    def _read_existing_local(self) -> LockInfo | None:
+        with contextlib.suppress(FileNotFoundError):
+            return LockInfo.parse(_read_local(self.path))
+        return None
+
+    def _create_remote(self, data: bytes) -> bool:
+        fs = self._loc.fs
+        if fs.exists(self.path):
+            return False
+        fs.pipe_file(self.path, data)
+        back = LockInfo.parse(fs.cat_file(self.path))
+        if back is None or back.token != self.info.token:  # another run wrote it meanwhile
+            raise StoreLockedError(self.store, back, self.path, kernel=False)
+        return True
+
+    def _read_existing_remote(self) -> LockInfo | None:
+        with contextlib.suppress(FileNotFoundError):
+            return LockInfo.parse(self._loc.fs.cat_file(self.path))
+        return None
+
+    def _write_file(self, data: bytes) -> None:
+        if self._loc.local:
+            tmp = f"{self.path}.{uuid.uuid4().hex[:8]}.partial"
+            with open(tmp, "wb") as f:
+                f.write(data)
+            os.replace(tmp, self.path)
+        else:
+            self._loc.fs.pipe_file(self.path, data)
+
+    def _remove_file(self) -> None:
+        with contextlib.suppress(FileNotFoundError):
+            if self._loc.local:
+                os.remove(self.path)
+            else:
+                self._loc.fs.rm(self.path)
+
+    def _start_heartbeat(self) -> None:
+        self._stop_beat.clear()
+        self._beat = threading.Thread(
+            target=self._heartbeat, name="rasterkit-store-lock", daemon=True
+        )
+        self._beat.start()
+
+    def _heartbeat(self) -> None:
+        """Rewrite the lock every :data:`HEARTBEAT_SECONDS` while it is held."""
+        while not self._stop_beat.wait(HEARTBEAT_SECONDS):
+            try:
+                self._write_file(replace(self.info, refreshed=_iso(_now())).to_bytes())
+            except OSError as exc:
+                log.warning("%s: could not refresh the lock %s: %s", self.store, self.path, exc)
+
+    def _still_ours(self) -> bool:
+        read = self._read_existing_local if self._loc.local else self._read_existing_remote
+        try:
+            holder = read()
+        except OSError:
+            return False
+        return holder is not None and holder.token == self.info.token
+
+    def release(self) -> None:
+        """Give the lock up and remove its file (only if it is still this one's)."""
+        if not self._held:
+            return
+        self._held = False
+        self._stop_beat.set()
+        if self._beat is not None:
+            self._beat.join()
+            self._beat = None
+        if self._fd is not None:
+            fd, self._fd = self._fd, None
+            with contextlib.suppress(OSError):
+                if _same_file(fd, self.path):
+                    os.remove(self.path)  # before unlocking: a waiter then retries
+            os.close(fd)
+        elif self._still_ours():
+            with contextlib.suppress(OSError):
+                self._remove_file()
