@@ -36,10 +36,9 @@ if _AS_PROGRAM:
 
 import click  # noqa: E402
 
-from rasterkit.errors import RasterkitError  # noqa: E402
+from rasterkit.errors import RasterkitError, StoreExistsError  # noqa: E402
 from rasterkit.executors import StopRequest, single_thread_environment  # noqa: E402
 from rasterkit_cli.common import CONTEXT  # noqa: E402
-from rasterkit_cli.options import config_options  # noqa: E402
 
 if TYPE_CHECKING:
     from rasterkit.convert import ConvertSummary, ShardResult
@@ -56,6 +55,7 @@ single_thread_environment()
 # needed here.
 from rasterkit.convert import ConvertOptions  # noqa: E402
 from rasterkit.presets import ParamSyntaxError, SpecOptions  # noqa: E402
+from rasterkit_cli.options import config_options  # noqa: E402
 
 
 @click.group(context_settings=CONTEXT)
@@ -165,11 +165,13 @@ def convert(
     quiet: bool,
     **options: Any,
 ) -> None:
-    """Convert WOMD tf.Example shards INPUTS... into the store OUTPUT.zarr.
+    """Convert WOMD shards INPUTS... into the store OUTPUT.zarr.
 
-    INPUTS are files, globs, directories or fsspec URLs (gs://, s3://, ...). One
-    input shard is one unit of work; each becomes visible in the store only once
-    complete, so an interrupted run continues with --resume.
+    INPUTS are shards of tf.Example or Scenario records (each shard's format is
+    detected on its first record, or given by --input-format): files, globs,
+    directories or fsspec URLs (gs://, s3://, ...). One input shard is one unit of
+    work; each becomes visible in the store only once complete, so an interrupted
+    run continues with --resume.
     """
     from rasterkit.convert import ConversionInterrupted, default_workers
     from rasterkit.convert import convert as run_convert
@@ -213,6 +215,11 @@ def convert(
             interrupted = exc.committed
         except KeyboardInterrupt:  # before or after the conversion proper
             interrupted = _committed_parts(output)
+        except StoreExistsError as exc:
+            raise click.ClickException(
+                f"{exc.url} already exists: add --overwrite to replace it or --resume to "
+                "continue the conversion that wrote it"
+            ) from None
         except (RasterkitError, ValueError) as exc:
             raise click.ClickException(str(exc)) from None
         except OSError as exc:  # e.g. the output is not writable, or its credentials fail
@@ -535,12 +542,14 @@ def _print_info(report: dict[str, Any]) -> None:
         click.echo(f"  ... and {len(report['sources']) - 20} more")
 
 
-@main.command(context_settings=CONTEXT)
+# ignore_unknown_options: a negative INDEX (-1, the last sample) is an argument, not a flag.
+@main.command(context_settings={**CONTEXT, "ignore_unknown_options": True})
 @click.argument("store_path")
 @click.argument("index", type=int)
 @click.option("-o", "--out", type=click.Path(dir_okay=False), required=True, help="PNG file.")
 def show(store_path: str, index: int, out: str) -> None:
-    """Draw sample INDEX of STORE_PATH: a colour composite with the future and every channel."""
+    """Draw sample INDEX of STORE_PATH (negative counts from the end): a colour composite
+    with the future and every channel."""
     from rasterkit.viz import sample_figure, save_png
 
     store = _open_store(store_path)

@@ -39,6 +39,16 @@ class StoreError(RasterkitError):
     """A zarr store that is missing, of another format version, or inconsistent."""
 
 
+class StoreExistsError(StoreError):
+    """The output store exists and neither overwriting nor resuming it was asked for.
+
+    ``url`` names it, so that a command line can say so in its own words (its flags)."""
+
+    def __init__(self, message: str, url: str):
+        super().__init__(message)
+        self.url = url
+
+
 class AccessError(RasterkitError):
     """A path or URL that exists perhaps, but cannot be read or written (permissions,
     credentials, network): one clear line instead of a traceback or retries."""

@@ -331,6 +331,8 @@ def read_root_attrs(loc: Location) -> dict[str, Any]:
     try:
         meta = loc.read_json("zarr.json")
     except FileNotFoundError:
+        if not loc.exists(""):
+            raise StoreError(f"{loc.url}: no such store (nothing at that path)") from None
         raise StoreError(f"{loc.url}: not a rasterkit store (no zarr.json)") from None
     except (OSError, ValueError) as exc:
         raise StoreError(f"{loc.url}: unreadable root metadata: {exc}") from exc

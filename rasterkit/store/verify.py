@@ -238,7 +238,7 @@ def verify_store(url: str, *, progress: Progress | None = None) -> VerifyReport:
     loc = Location(url)
     report = VerifyReport(url)
     if not loc.exists("zarr.json"):
-        raise StoreError(f"{url}: not a rasterkit store (no zarr.json)")
+        read_root_attrs(loc)  # raises the StoreError that says what is there instead
     try:
         attrs = read_root_attrs(loc)
     except StoreError as exc:

@@ -28,7 +28,7 @@ import google_crc32c
 import numpy as np
 import zarr
 
-from rasterkit.errors import StoreError
+from rasterkit.errors import StoreError, StoreExistsError
 from rasterkit.store.format import (
     DEFAULT_RASTER_CODEC,
     DEFAULT_SHARD_SAMPLES,
@@ -220,9 +220,10 @@ def create_store(
     if exists and resume:
         return _resume(loc, spec, names, shape, codec, int(shard_samples))
     if exists and not overwrite:
-        raise StoreError(
+        raise StoreExistsError(
             f"{loc.url} already exists; pass overwrite=True to replace it or resume=True "
-            "to continue it"
+            "to continue it",
+            loc.url,
         )
     if overwrite:
         _remove_existing(loc)

@@ -416,5 +416,5 @@ def test_memory_store_lists_each_part_once_and_verifies(monkeypatch):
 
 
 def test_verify_of_a_missing_store_is_one_line(tmp_path):
-    assert_one_line_error(run_cli("verify", str(tmp_path / "none.zarr")), "not a rasterkit store")
+    assert_one_line_error(run_cli("verify", str(tmp_path / "none.zarr")), "no such store")
     assert not os.path.exists(tmp_path / "none.zarr")

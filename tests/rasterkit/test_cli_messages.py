@@ -1,0 +1,54 @@
+"""Messages a user of the ``rasterkit`` command meets, in the command line's own words:
+one line, no traceback, the flags the user can type."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+
+from rasterkit.store import open_store
+from rasterkit_cli.rasterkit import main as cli
+
+
+@pytest.fixture(scope="module")
+def example(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("messages") / "example.zarr"
+    result = CliRunner().invoke(cli, ["convert", "--example", str(out), "-q"])
+    assert result.exit_code == 0, result.output
+    return out
+
+
+def _one_line_error(result) -> str:
+    assert result.exit_code == 1, result.output
+    assert "Traceback" not in result.output
+    lines = [line for line in result.output.splitlines() if line.strip()]
+    assert len(lines) == 1, result.output
+    return lines[0]
+
+
+def test_an_existing_output_names_the_cli_flags(example: Path) -> None:
+    result = CliRunner().invoke(cli, ["convert", "--example", str(example), "-q"])
+    line = _one_line_error(result)
+    assert "--overwrite" in line and "--resume" in line
+    assert "overwrite=True" not in line and "resume=True" not in line
+
+
+def test_a_store_path_that_does_not_exist_says_so(tmp_path: Path) -> None:
+    for command in (["info"], ["verify"]):
+        result = CliRunner().invoke(cli, [*command, str(tmp_path / "nothing.zarr")])
+        line = _one_line_error(result)
+        assert "no such store" in line and "zarr.json" not in line
+
+
+def test_show_takes_a_negative_index_from_the_end(example: Path, tmp_path: Path) -> None:
+    last, also_last = tmp_path / "last.png", tmp_path / "also-last.png"
+    n = len(open_store(str(example)))
+    runner = CliRunner()
+    assert runner.invoke(cli, ["show", str(example), "-1", "-o", str(last)]).exit_code == 0
+    result = runner.invoke(cli, ["show", str(example), str(n - 1), "-o", str(also_last)])
+    assert result.exit_code == 0, result.output
+    assert last.read_bytes() == also_last.read_bytes()
+    line = _one_line_error(runner.invoke(cli, ["show", str(example), str(-n - 1), "-o", "x"]))
+    assert "out of range" in line and str(n) in line
