@@ -5,9 +5,11 @@ Runs ``rasterkit.convert`` on one worker process (one core) for
   * synthetic WOMD-schema shards (128 agents, 91 steps, 20000 roadgraph points),
 in the default selection (tracks_to_predict) and in ``--select all``, and prints
 one table. Rates are the shard task's own time (read, parse, rasterize, write);
-the once-per-conversion worker start-up is printed apart. Usage::
+the once-per-conversion worker start-up is printed apart. ``--huge-boxes`` adds the
+real record with every agent's box 1e6 m x 1e6 m (issue #9: such boxes once cost
+seconds per record in the reference preset). Usage::
 
-    python benchmarks/convert.py [--real PATH] [--copies 40] [--scenarios 24]
+    python benchmarks/convert.py [--real PATH] [--copies 40] [--scenarios 24] [--huge-boxes]
 
 The machine this runs on may be shared and noisy: compare rows of one run.
 """
@@ -27,7 +29,7 @@ from rasterkit.convert import ConvertOptions, convert
 from rasterkit.executors import ProcessExecutor, single_thread_environment
 from rasterkit.presets import get_preset
 from rasterkit.store import open_store
-from rasterkit.womd import iter_records, write_records, write_shard
+from rasterkit.womd import encode_example, iter_records, parse_example, write_records, write_shard
 
 DEFAULT_REAL = Path(__file__).resolve().parents[2] / "shared/womd/motion_data_one_example.tfrecord"
 
@@ -60,6 +62,15 @@ def _run(name: str, shard: str, out: Path, preset: str, selection: str) -> dict:
     }
 
 
+def _huge_boxes(raw: bytes) -> bytes:
+    """The record with every agent's box 1e6 m long and wide, at every step."""
+    features = parse_example(raw)
+    for name, values in features.items():
+        if name.startswith("state/") and name.endswith(("/length", "/width")):
+            values[:] = 1e6
+    return encode_example(features)
+
+
 def _startup_seconds() -> float:
     """Wall-clock seconds for a fresh interpreter to import the forkserver's preload."""
     subprocess.run([sys.executable, "-c", "import rasterkit._preload"], check=True)  # warm cache
@@ -75,6 +86,7 @@ def main() -> None:
     ap.add_argument("--scenarios", type=int, default=24, help="synthetic scenarios")
     ap.add_argument("--preset", default="motioncnn")
     ap.add_argument("--repeat", type=int, default=3, help="round-robin repeats of every row")
+    ap.add_argument("--huge-boxes", action="store_true", help="add the real record, boxes 1e6 m")
     args = ap.parse_args()
     single_thread_environment()  # one core per worker, as `rasterkit convert` runs them
 
@@ -87,6 +99,10 @@ def main() -> None:
             real = tmp / "real.tfrecord"
             write_records(real, [raw] * args.copies)
             datasets.append((f"real x{args.copies}", str(real)))
+            if args.huge_boxes:
+                huge = tmp / "huge.tfrecord"
+                write_records(huge, [_huge_boxes(raw)] * args.copies)
+                datasets.append((f"1e6m x{args.copies}", str(huge)))
         else:
             print(f"(real record not found at {args.real}: synthetic only)", file=sys.stderr)
         synth = write_shard(tmp / "synthetic.tfrecord", args.scenarios, seed=0)

@@ -12,6 +12,10 @@ with a compiled scan-line loop (:func:`~rasterkit.layers.draw.fill_parallelogram
 truncated towards zero, kept for the reference preset. OpenCV fills several
 polygons of one call with the even-odd rule, so that path groups overlapping boxes
 into separate calls (a per-scene overlap test) and draws parked agents once.
+
+Both fills draw boxes of any size at any distance: a box reaching far outside the
+raster is rebuilt from its centre and half-axes and clipped to the raster first
+(:mod:`rasterkit.layers.clip`); one that covers the whole raster fills its channel.
 """
 
 from __future__ import annotations
@@ -25,11 +29,33 @@ import numpy as np
 
 from rasterkit.frame import AgentFrame
 from rasterkit.layers.base import Layer
+from rasterkit.layers.clip import (
+    CLIP_MARGIN_PX,
+    Rect,
+    clip_boxes,
+    image_rect,
+    inside,
+    inside_mask,
+    surely_inside,
+    world_bounds,
+)
 from rasterkit.layers.draw import cull_boxes, fill_boxes, fill_parallelograms, overlap_groups
 from rasterkit.scene import CURRENT, N_HISTORY, Scene
 
 # Slack (metres) of the per-scene overlap test; far above sub-pixel rounding (~2 mm).
 OVERLAP_MARGIN_M = 0.05
+#: Boxes of the ``coverage`` fill with a corner farther than this (pixels) outside the
+#: raster are rebuilt from centre and half-axes and clipped (:func:`clip_boxes`);
+#: nearer corners are precise to ~1e-11 px and the fill kernel skips what is outside.
+COVERAGE_SAFE_PX = 2.0**16
+#: The same for the ``opencv`` fill, among the boxes that meet the raster: fillPoly
+#: walks every scan line of a polygon, so none taller than the raster and this
+#: margin reaches it (real boxes are far smaller), and no corner overflows int32.
+OPENCV_SAFE_PX = 256.0
+#: Boxes with a half-axis longer than this (metres) get a drawing group of their own
+#: in the ``opencv`` fill, without the overlap test: the pairs that such boxes make
+#: would cost time, and for 1e30 m their corners are too coarse for the test.
+HUGE_BOX_M = 1000.0
 
 
 @dataclass(frozen=True)
@@ -63,15 +89,11 @@ class AgentBoxParams:
             raise ValueError("fill must be 'coverage' or 'opencv'")
 
 
-@functools.lru_cache(maxsize=2)
-def world_boxes(scene: Scene, n_steps: int, box_size: str) -> np.ndarray:
-    """Box corners (A, n_steps, 4, 2) of every agent at the last ``n_steps`` history
-    steps, world metres, read-only.
-
-    Computed once per scene and shared by the layers that draw boxes with the same
-    settings (target history and other agents), so a scene's arrays must not change
-    once it is being rasterized. ``box_size`` as in :class:`AgentBoxParams`.
-    """
+def _box_inputs(
+    scene: Scene, n_steps: int, box_size: str
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Centres (A, T, 2), headings (A, T) and half sizes (A, T, 2) (length, width) of
+    every agent's box at the last ``n_steps`` history steps, float64 world metres."""
     agents = scene.agents
     steps = slice(CURRENT + 1 - n_steps, CURRENT + 1)
     xy = agents.xy[:, steps].astype(np.float64)
@@ -82,6 +104,19 @@ def world_boxes(scene: Scene, n_steps: int, box_size: str) -> np.ndarray:
     else:
         length, width = agents.length[:, steps], agents.width[:, steps]
     half = np.stack([length, width], axis=-1).astype(np.float64) / 2  # (A, T, 2)
+    return xy, heading, half
+
+
+@functools.lru_cache(maxsize=2)
+def world_boxes(scene: Scene, n_steps: int, box_size: str) -> np.ndarray:
+    """Box corners (A, n_steps, 4, 2) of every agent at the last ``n_steps`` history
+    steps, world metres, read-only.
+
+    Computed once per scene and shared by the layers that draw boxes with the same
+    settings (target history and other agents), so a scene's arrays must not change
+    once it is being rasterized. ``box_size`` as in :class:`AgentBoxParams`.
+    """
+    xy, heading, half = _box_inputs(scene, n_steps, box_size)
     unit = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
     local = unit[None, None] * half[:, :, None, :]  # (A, T, 4, 2)
     c, s = np.cos(heading)[..., None], np.sin(heading)[..., None]
@@ -93,6 +128,30 @@ def world_boxes(scene: Scene, n_steps: int, box_size: str) -> np.ndarray:
     return corners
 
 
+@functools.lru_cache(maxsize=2)
+def _world_box_bounds(scene: Scene, n_steps: int, box_size: str) -> Rect | None:
+    """World bounds of every finite corner of :func:`world_boxes`, drawn or not (cheaper
+    than picking the drawn ones, and no less useful), once per scene for both layers."""
+    return world_bounds(world_boxes(scene, n_steps, box_size))
+
+
+@functools.lru_cache(maxsize=2)
+def world_box_axes(scene: Scene, n_steps: int, box_size: str) -> tuple[np.ndarray, np.ndarray]:
+    """Centres (A, n_steps, 2) and half-axes (A, n_steps, 2, 2) of the boxes of
+    :func:`world_boxes`, world metres, read-only: row 0 of the half-axes runs along the
+    heading (half the length), row 1 across it (half the width). The same boxes,
+    precise where corners are not: for a box of 1e30 m, ``centre + half-axis`` rounds
+    the centre away."""
+    xy, heading, half = _box_inputs(scene, n_steps, box_size)
+    c, s = np.cos(heading), np.sin(heading)
+    along = np.stack([c, s], axis=-1) * half[..., :1]
+    across = np.stack([-s, c], axis=-1) * half[..., 1:]
+    axes = np.stack([along, across], axis=-2)
+    xy.setflags(write=False)
+    axes.setflags(write=False)
+    return xy, axes
+
+
 @dataclass(frozen=True, eq=False)
 class PreparedBoxes:
     """World-frame box corners (A, T, 4, 2) and the boxes to draw per step (A, T).
@@ -100,13 +159,19 @@ class PreparedBoxes:
     For the ``opencv`` fill only: drawing groups (A, T), which keep overlapping boxes
     of a step apart, and the agents whose box is the same at every step (A,), drawn
     once for all steps (and then not in ``drawable``). The ``coverage`` fill needs
-    neither: its groups are all 0 and no agent is static.
+    neither: its groups are all 0 and no agent is static. ``bounds`` (world) hold every
+    finite corner, so that most targets skip the far-box check
+    (:func:`~rasterkit.layers.clip.surely_inside`); ``axes_key`` are the arguments of
+    :func:`world_box_axes`, which rebuilds the boxes too far or too big to be drawn
+    from their corners.
     """
 
     corners: np.ndarray
     drawable: np.ndarray
     groups: np.ndarray
     static: np.ndarray
+    bounds: Rect | None
+    axes_key: tuple[Scene, int, str]
 
 
 class _AgentBoxLayer(Layer):
@@ -133,47 +198,149 @@ class _AgentBoxLayer(Layer):
         static = np.zeros(len(drawable), bool)
         groups = np.zeros(drawable.shape, np.int16)
         if p.fill == "opencv":
+            centres, axes = world_box_axes(scene, p.n_steps, p.box_size)
             if self._may_overlap:
-                groups = overlap_groups(corners, drawable, margin=OVERLAP_MARGIN_M)
-            # Parked agents: the same box at every step is drawn once and copied to all steps.
+                huge = drawable & (np.abs(axes).max(axis=(2, 3)) > HUGE_BOX_M)
+                groups = overlap_groups(corners, drawable & ~huge, margin=OVERLAP_MARGIN_M)
+                groups = _own_groups(groups, huge)
+            # Parked agents: the same box at every step is drawn once and copied to all
+            # steps (the same centre and axes too: corners of a 1e30 m box lose the centre).
             static = drawable.all(axis=1) & (corners == corners[:, :1]).all(axis=(1, 2, 3))
+            static &= (centres == centres[:, :1]).all(axis=(1, 2))
+            static &= (axes == axes[:, :1]).all(axis=(1, 2, 3))
             static &= p.n_steps > 1
-        return PreparedBoxes(corners, drawable & ~static[:, None], groups, static)
+        key = (scene, p.n_steps, p.box_size)
+        bounds = _world_box_bounds(*key)
+        return PreparedBoxes(corners, drawable & ~static[:, None], groups, static, bounds, key)
 
     @abstractmethod
     def _agents_mask(self, n_agents: int, target: int) -> np.ndarray:
         """Which agent slots this layer draws for the target in slot ``target``."""
 
     def render(self, prepared: PreparedBoxes, frame: AgentFrame, out: np.ndarray) -> None:
+        """Fill this layer's boxes into their step's channel; far or huge boxes are
+        clipped first (see the module docstring)."""
         who = self._agents_mask(prepared.drawable.shape[0], frame.agent_index)
+        value = self.params.value
         if self.params.fill == "coverage":
             agent_idx, step_idx = np.nonzero(prepared.drawable & who[:, None])
             boxes = frame.to_pixels(prepared.corners[agent_idx, step_idx])
-            fill_parallelograms(out, boxes, step_idx, self.params.value)
+            g = frame.geometry
+            safe = image_rect(g.width, g.height, COVERAGE_SAFE_PX)
+            if not surely_inside(prepared.bounds, frame, safe) and not inside(boxes, safe):
+                which = (agent_idx, step_idx)
+                boxes, keep, full = _clip_far_boxes(
+                    prepared, frame, boxes, which, COVERAGE_SAFE_PX, 1.0
+                )
+                step_idx = step_idx[keep]
+                rest = _fill_covered_steps(out, step_idx, full, value)
+                boxes, step_idx = boxes[rest], step_idx[rest]
+            fill_parallelograms(out, boxes, step_idx, value)
             return
-        shift, value = frame.geometry.subpixel_bits, self.params.value
+        shift = frame.geometry.subpixel_bits
         static = np.flatnonzero(prepared.static & who)
         if len(static):
-            boxes = frame.to_fixed(prepared.corners[static, 0])
-            seen = cull_boxes(boxes, frame.pixel_bounds_fixed())
-            if seen.any():
+            boxes, seen, full = _fixed_boxes(prepared, frame, static, np.zeros_like(static))
+            if len(seen):
                 once = np.zeros(out.shape[1:], np.uint8)
                 # A parked box that overlaps anything at any step gets a call of its own.
                 clash = prepared.groups[static[seen]].any(axis=1)
                 groups = np.where(clash, np.arange(1, len(clash) + 1), 0)
-                fill_boxes(once, boxes[seen], value, shift, groups)
+                if full.any():
+                    once[:] = value
+                else:
+                    fill_boxes(once, boxes, value, shift, groups)
                 for t in range(out.shape[0]):
                     np.maximum(out[t], once, out=out[t])
-        drawable = prepared.drawable & who[:, None]
-        agent_idx, step_idx = np.nonzero(drawable)
+        agent_idx, step_idx = np.nonzero(prepared.drawable & who[:, None])
         if len(agent_idx) == 0:
             return
-        boxes = frame.to_fixed(prepared.corners[agent_idx, step_idx])  # (n, 4, 2)
-        seen = cull_boxes(boxes, frame.pixel_bounds_fixed())
-        if not seen.all():
-            boxes, step_idx, agent_idx = boxes[seen], step_idx[seen], agent_idx[seen]
+        boxes, seen, full = _fixed_boxes(prepared, frame, agent_idx, step_idx)
+        if len(seen) < len(agent_idx):
+            step_idx, agent_idx = step_idx[seen], agent_idx[seen]
+        if full.any():
+            rest = _fill_covered_steps(out, step_idx, full, value)
+            boxes, step_idx, agent_idx = boxes[rest], step_idx[rest], agent_idx[rest]
         groups = prepared.groups[agent_idx, step_idx]
         _fill_steps(out, boxes, step_idx, groups, value, shift)
+
+
+def _fill_covered_steps(
+    out: np.ndarray, step_idx: np.ndarray, full: np.ndarray, value: int
+) -> np.ndarray:
+    """Set every pixel of the channels (of ``out``, (T, H, W)) where a box covers the
+    whole raster (``full`` (n,), boxes of channel ``step_idx`` (n,)): the mask (n,) of
+    the boxes left to draw, those of the other channels."""
+    if not full.any():
+        return np.ones(len(step_idx), bool)
+    covered = np.zeros(len(out), bool)
+    covered[step_idx[full]] = True
+    out[covered] = value
+    return ~covered[step_idx]
+
+
+def _own_groups(groups: np.ndarray, alone: np.ndarray) -> np.ndarray:
+    """``groups`` (A, T) with every box of ``alone`` (A, T) in a drawing group of its own
+    at its step, as if it overlapped every other box of the step."""
+    if not alone.any():
+        return groups
+    groups = groups.copy()
+    top = int(groups.max()) + 1
+    for t in np.flatnonzero(alone.any(axis=0)).tolist():
+        agents = np.flatnonzero(alone[:, t])
+        groups[agents, t] = top + np.arange(len(agents))
+    return groups
+
+
+def _clip_far_boxes(
+    prepared: PreparedBoxes,
+    frame: AgentFrame,
+    boxes: np.ndarray,
+    which: tuple[np.ndarray, np.ndarray],
+    safe_px: float,
+    scale: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``boxes`` (n, 4, 2) of (agent, step) ``which``, in 1/``scale`` pixels, with the
+    far ones (a corner more than ``safe_px`` outside the raster) rebuilt from centre and
+    half-axes and clipped to the raster (:func:`~rasterkit.layers.clip.clip_boxes`):
+    (boxes, keep (n,), full), in their order, those that miss the raster left out;
+    ``full`` marks the boxes kept that cover the whole raster."""
+    g = frame.geometry
+    near = inside_mask(boxes, image_rect(g.width, g.height, safe_px, scale))  # (n, 4)
+    far = ~(near[:, 0] & near[:, 1] & near[:, 2] & near[:, 3])
+    affine = frame.pixel_affine * scale  # exactly the fixed-point map for scale 2**bits
+    agent_idx, step_idx = which[0][far], which[1][far]
+    centres, axes = world_box_axes(*prepared.axes_key)
+    centres = centres[agent_idx, step_idx] @ affine[:, :2].T + affine[:, 2]
+    axes = axes[agent_idx, step_idx] @ affine[:, :2].T
+    rect = image_rect(g.width, g.height, CLIP_MARGIN_PX, scale)
+    clipped, kept, covers = clip_boxes(centres, axes, rect)
+    boxes = boxes.copy()
+    boxes[far] = clipped
+    keep, full = np.ones(len(boxes), bool), np.zeros(len(boxes), bool)
+    keep[far], full[far] = kept, covers
+    return boxes[keep], keep, full[keep]
+
+
+def _fixed_boxes(
+    prepared: PreparedBoxes, frame: AgentFrame, agent_idx: np.ndarray, step_idx: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """int32 fixed-point corners (m, 4, 2) of the boxes (agent_idx, step_idx) that meet
+    the raster, their indices (m,) into ``agent_idx`` and which of them cover the whole
+    raster (m,): the reference renderer's corners truncated towards zero, far or huge
+    boxes clipped first (only those can be marked as covering)."""
+    boxes = np.trunc(frame.to_fixed_float(prepared.corners[agent_idx, step_idx]))
+    seen = np.flatnonzero(cull_boxes(boxes, frame.pixel_bounds_fixed()))
+    if len(seen) < len(boxes):
+        boxes = boxes[seen]
+    g, scale = frame.geometry, float(1 << frame.geometry.subpixel_bits)
+    full = np.zeros(len(seen), bool)
+    safe = image_rect(g.width, g.height, OPENCV_SAFE_PX, scale)
+    if not surely_inside(prepared.bounds, frame, safe, scale) and not inside(boxes, safe):
+        which = (agent_idx[seen], step_idx[seen])
+        boxes, keep, full = _clip_far_boxes(prepared, frame, boxes, which, OPENCV_SAFE_PX, scale)
+        boxes, seen = np.trunc(boxes), seen[keep]
+    return boxes.astype(np.int32), seen, full
 
 
 def _fill_steps(

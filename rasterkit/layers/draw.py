@@ -305,10 +305,10 @@ def _draw_polylines_loop(
             if not (math.isfinite(points[i, 0]) and math.isfinite(points[i, 1])):
                 raise ValueError("points must be finite")
         value = np.uint8(values[line])
-        if b - a == 1:  # a single point: its pixel
-            col, row = math.floor(points[a, 0] + 0.5), math.floor(points[a, 1] + 0.5)
-            if 0 <= col < width and 0 <= row < height:
-                img[row, col] = value
+        if b - a == 1:  # a single point: its pixel (compared before rounding: any size)
+            x, y = points[a, 0] + 0.5, points[a, 1] + 0.5
+            if 0.0 <= x < width and 0.0 <= y < height:
+                img[math.floor(y), math.floor(x)] = value
         for s in range(b - a - 1 + (1 if closed and b - a > 2 else 0)):
             i, j = a + s, a + s + 1 if a + s + 1 < b else a
             # Step along the major axis (u), one pixel per step; v is the minor axis.

@@ -23,7 +23,8 @@ reads that as ``roadmap_reference``.
 
 Both share :class:`_MapLayer`: the roadgraph is grouped by id once per scene (in
 the scene model) and turned into draw lists (:meth:`_MapLayer.prepare`); each
-target transforms all points in one pass and culls polylines outside the image.
+target transforms all points in one pass and culls polylines outside the image;
+segments that reach far outside it are clipped first (:mod:`rasterkit.layers.clip`).
 The semantic layer then draws each channel's polylines in one compiled call
 (:func:`~rasterkit.layers.draw.draw_polylines`: 1-pixel 8-connected lines on the
 sub-pixel geometry); the reference layer hands runs of equal colour to OpenCV, as
@@ -42,6 +43,16 @@ import numpy as np
 
 from rasterkit.frame import AgentFrame
 from rasterkit.layers.base import Layer
+from rasterkit.layers.clip import (
+    CLIP_MARGIN_PX,
+    Rect,
+    clip_polylines,
+    image_rect,
+    inside,
+    inside_mask,
+    surely_inside,
+    world_bounds,
+)
 from rasterkit.layers.draw import (
     draw_polylines,
     draw_polylines_runs,
@@ -78,6 +89,16 @@ BOUNDARY_VALUES = {
 CROSSWALK, SPEED_BUMP, STOP_SIGN = 18, 19, 17
 CONTROL_VALUES = {"crosswalk": 70, "speed_bump": 40, "stop_sign": 230}
 TL_VALUES = {"unknown": 110, "green": 150, "yellow": 200, "red": 255}
+
+#: Map points farther than this (pixels) outside the raster make the semantic layer
+#: clip the segments they end (:func:`~rasterkit.layers.clip.clip_polylines`) to
+#: :data:`~rasterkit.layers.clip.CLIP_MARGIN_PX` around the raster; nearer ones are
+#: drawn as they are (precise to ~1e-11 px).
+LINE_SAFE_PX = 2.0**16
+#: The same for the reference layer, in fixed-point units around the origin: OpenCV
+#: takes int32 coordinates, so segments ending beyond are clipped to this square,
+#: far enough that rounding the new endpoint moves the line in the raster by ~1e-7 px.
+REFERENCE_SAFE_FIXED = 2.0**30
 
 
 @dataclass(frozen=True)
@@ -126,6 +147,7 @@ class PreparedMap:
     draw_lists: tuple[DrawList, ...]
     disks: np.ndarray  # (n, 2) world centres, drawn into the control channel
     disk_value: int
+    bounds: Rect | None = None  # world bounds of ``points`` (None: check every target)
 
 
 def _lookup(table: dict[int, int], types: np.ndarray) -> np.ndarray:
@@ -200,9 +222,9 @@ class RoadmapLayer(_MapLayer):
         stop = np.flatnonzero(rg.types == STOP_SIGN)
         disks = points[rg.offsets[stop]] if len(points) else np.zeros((0, 2))
         points, offsets = simplify_polylines(points, offsets, self.params.simplify_tolerance)
-        return PreparedMap(
-            points, offsets, offsets.tolist(), tuple(lists), disks, CONTROL_VALUES["stop_sign"]
-        )
+        value = CONTROL_VALUES["stop_sign"]
+        bounds = world_bounds(points)
+        return PreparedMap(points, offsets, offsets.tolist(), tuple(lists), disks, value, bounds)
 
     @staticmethod
     def _draw_lists(scene: Scene) -> list[DrawList]:
@@ -233,18 +255,26 @@ class RoadmapLayer(_MapLayer):
         return lists
 
     def render(self, prepared: PreparedMap, frame: AgentFrame, out: np.ndarray) -> None:
+        g = frame.geometry
         if len(prepared.points):
             # Each draw list in one compiled call (float pixels).
             pixels = frame.to_pixels(prepared.points)
+            safe = image_rect(g.width, g.height, LINE_SAFE_PX)
+            rect = image_rect(g.width, g.height, CLIP_MARGIN_PX)
+            far = not surely_inside(prepared.bounds, frame, safe) and not inside(pixels, safe)
             for dl, order in self._visible_orders(prepared, pixels, frame.pixel_bounds()):
-                draw_polylines(
-                    out[dl.channel], pixels, prepared.offsets, order, dl.values, dl.closed
-                )
+                lines = pixels, prepared.offsets, order, dl.values
+                if far:
+                    lines = clip_polylines(*lines, dl.closed, rect, safe)
+                draw_polylines(out[dl.channel], *lines, dl.closed)
         if len(prepared.disks):
-            shift = frame.geometry.subpixel_bits
-            g = frame.geometry
-            radius = round(self.params.stop_sign_radius * g.pixels_per_metre * (1 << shift))
-            for cx, cy in frame.to_fixed(prepared.disks).tolist():
+            shift = g.subpixel_bits
+            radius_px = self.params.stop_sign_radius * g.pixels_per_metre
+            radius = round(radius_px * (1 << shift))
+            centres = frame.to_fixed_float(prepared.disks)
+            # Disks wholly outside the raster draw nothing (and may not fit in int32).
+            near = inside_mask(centres, image_rect(g.width, g.height, radius_px + 2, 1 << shift))
+            for cx, cy in centres[near].astype(np.int32).tolist():
                 cv2.circle(out[2], (cx, cy), radius, prepared.disk_value, -1, cv2.LINE_8, shift)
 
 
@@ -266,19 +296,42 @@ class ReferenceRoadmapLayer(_MapLayer):
             colours[hit] = REFERENCE_TL_COLOURS[name]
         order = np.flatnonzero(rg.ids >= 0)
         lists = (DrawList(None, order, colours, closed=False),)
+        points = rg.xy.astype(np.float64)
         return PreparedMap(
-            rg.xy.astype(np.float64), rg.offsets, rg.offsets.tolist(), lists, np.zeros((0, 2)), 0
+            points,
+            rg.offsets,
+            rg.offsets.tolist(),
+            lists,
+            np.zeros((0, 2)),
+            0,
+            world_bounds(points),
         )
 
     def render(self, prepared: PreparedMap, frame: AgentFrame, out: np.ndarray) -> None:
-        """OpenCV, as the authors draw: fixed-point corners truncated towards zero."""
+        """OpenCV, as the authors draw: fixed-point corners truncated towards zero.
+
+        Segments that end outside :data:`REFERENCE_SAFE_FIXED` (which would overflow
+        OpenCV's int32 coordinates) are clipped to it first.
+        """
         if not len(prepared.points):
             return
         shift = frame.geometry.subpixel_bits
-        fixed = frame.to_fixed(prepared.points)
+        fixed = frame.to_fixed_float(prepared.points)
+        limit = REFERENCE_SAFE_FIXED
+        safe = (-limit, -limit, limit, limit)
+        far = not surely_inside(prepared.bounds, frame, safe, 1 << shift) and not inside(
+            fixed, safe
+        )
+        fixed = np.trunc(fixed) if far else fixed.astype(np.int32)
         img = out.transpose(1, 2, 0).copy()  # the colours go into an HWC scratch image
         for dl, order in self._visible_orders(prepared, fixed, frame.pixel_bounds_fixed()):
-            draw_polylines_runs(
-                img, fixed, prepared.offset_list, order, dl.values, dl.closed, shift
-            )
+            lines = fixed, prepared.offset_list, order, dl.values
+            if far:
+                points, offsets, order, values = clip_polylines(
+                    fixed, prepared.offsets, order, dl.values, dl.closed, safe, safe
+                )
+                # The old points of clipped polylines stay in the array, unused: bound them.
+                points = np.clip(np.trunc(points), -limit, limit).astype(np.int32)
+                lines = points, offsets.tolist(), order, values
+            draw_polylines_runs(img, *lines, dl.closed, shift)
         out[:] = img.transpose(2, 0, 1)
