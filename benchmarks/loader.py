@@ -229,7 +229,10 @@ def payload_runner(
     return run, loader
 
 
-def main() -> None:
+Row = tuple[str, str, Callable[[int], int]]
+
+
+def arguments() -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--real", type=Path, default=DEFAULT_REAL, help="the real WOMD record")
     p.add_argument("--copies", type=int, default=12, help="replications of the real record")
@@ -244,8 +247,72 @@ def main() -> None:
     p.add_argument("--shard-transports", nargs="+", default=["raw", "packed"])
     p.add_argument("--shuffle-window", type=int, default=4, help="shard order: batches/window")
     p.add_argument("--no-npz", action="store_true", help="leave out the npz rows")
-    args = p.parse_args()
+    return p.parse_args()
 
+
+def npz_rows(store_path: str, tmp: Path, args: argparse.Namespace) -> tuple[list[Row], str]:
+    """The authors' layout (one .npz per sample), and the bytes a sample takes in it."""
+    if args.no_npz:
+        return [], ""
+    n = len(open_store(store_path))
+    npz_c = write_npz(store_path, tmp / "npz", compressed=True)
+    npz_u = write_npz(store_path, tmp / "npz-raw", compressed=False)
+    size_c = sum(os.path.getsize(f) for f in npz_c) / n
+    size_u = sum(os.path.getsize(f) for f in npz_u) / n
+    rows = [
+        ("npz per sample (savez_compressed)", "1 proc", npz_runner(npz_c, args.batches)),
+        ("npz per sample (savez)", "1 proc", npz_runner(npz_u, args.batches)),
+    ]
+    return rows, f", npz compressed {size_c / 1e3:.1f} KB, npz {size_u / 1e3:.0f} KB"
+
+
+def loader_rows(
+    store_ds: MotionDataset, shard_ds: ShardDataset, args: argparse.Namespace
+) -> tuple[list[Row], list[BatchLoader]]:
+    """The BatchLoader rows: the store per transport and worker count, then the shards."""
+    rows: list[Row] = []
+    loaders: list[BatchLoader] = []
+
+    def add(name: str, workers: int, made: tuple[Callable[[int], int], BatchLoader]) -> None:
+        rows.append((name, f"{workers} workers", made[0]))
+        loaders.append(made[1])
+
+    b, window = args.batches, args.shuffle_window
+    for transport in args.transports:
+        for w in args.workers:
+            add(f"BatchLoader {transport}", w, loader_runner(store_ds, b, transport, w))
+    for transport in args.shard_transports:
+        for w in args.shard_workers:
+            made = loader_runner(shard_ds, b, transport, w, window=window)
+            add(f"shards (rasterized), {transport}", w, made)
+    if "packed" in args.transports:
+        for w in [w for w in args.workers if w > 0]:
+            add("packed, to main process (GPU unpacks)", w, payload_runner(store_ds, b, w))
+    if "packed" in args.shard_transports:
+        for w in [w for w in args.shard_workers if w > 0]:
+            made = payload_runner(shard_ds, b, w, window)
+            add("shards packed, to main (GPU unpacks)", w, made)
+    if "compressed" in args.transports:
+        made = loader_runner(store_ds, b, "compressed", 0, reuse=False)
+        add("BatchLoader compressed, fresh buffers", 0, made)
+    return rows, loaders
+
+
+def measure(rows: list[Row], rounds: int) -> list[list[float]]:
+    """samples/s of every row in every round (round-robin, after one warm-up pass)."""
+    for _, _, run in rows:  # warm-up: page cache, worker start, caches
+        run(99)
+    rates: list[list[float]] = [[] for _ in rows]
+    for r in range(rounds):
+        for k, (_, _, run) in enumerate(rows):
+            t = time.perf_counter()
+            count = run(r)
+            rates[k].append(count / (time.perf_counter() - t))
+    return rates
+
+
+def main() -> None:
+    args = arguments()
     tmp = Path(tempfile.mkdtemp(prefix="motioncnn-loader-bench-"))
     loaders: list[BatchLoader] = []
     try:
@@ -253,68 +320,23 @@ def main() -> None:
         store_path, shards, options, what = make_store(tmp, args)
         n = len(open_store(store_path))
         size = open_store(store_path).nbytes_on_disk() / n
-        rows: list[tuple[str, str, Callable[[int], int]]] = []
-        if not args.no_npz:
-            npz_c = write_npz(store_path, tmp / "npz", compressed=True)
-            npz_u = write_npz(store_path, tmp / "npz-raw", compressed=False)
-            size_c = sum(os.path.getsize(f) for f in npz_c) / n
-            size_u = sum(os.path.getsize(f) for f in npz_u) / n
-            rows += [
-                ("npz per sample (savez_compressed)", "1 proc", npz_runner(npz_c, args.batches)),
-                ("npz per sample (savez)", "1 proc", npz_runner(npz_u, args.batches)),
-            ]
+        rows, npz_sizes = npz_rows(store_path, tmp, args)
         shard_ds = open_shard_dataset(shards, options, tmp)
         sys.stderr.write(f"prepared {n} samples in {time.perf_counter() - t0:.1f} s\n")
         rows.append(("store[i], one at a time", "1 proc", store_runner(store_path, args.batches)))
-        store_ds = MotionDataset(store_path)
-        for transport in args.transports:
-            for w in args.workers:
-                run, loader = loader_runner(store_ds, args.batches, transport, w)
-                loaders.append(loader)
-                rows.append((f"BatchLoader {transport}", f"{w} workers", run))
-        for transport in args.shard_transports:
-            for w in args.shard_workers:
-                run, loader = loader_runner(
-                    shard_ds, args.batches, transport, w, window=args.shuffle_window
-                )
-                loaders.append(loader)
-                rows.append((f"shards (rasterized), {transport}", f"{w} workers", run))
-        if "packed" in args.transports:
-            for w in [w for w in args.workers if w > 0]:
-                run, loader = payload_runner(store_ds, args.batches, w)
-                loaders.append(loader)
-                rows.append(("packed, to main process (GPU unpacks)", f"{w} workers", run))
-        if "packed" in args.shard_transports:
-            for w in [w for w in args.shard_workers if w > 0]:
-                run, loader = payload_runner(shard_ds, args.batches, w, args.shuffle_window)
-                loaders.append(loader)
-                rows.append(("shards packed, to main (GPU unpacks)", f"{w} workers", run))
-        if "compressed" in args.transports:
-            run, loader = loader_runner(store_ds, args.batches, "compressed", 0, reuse=False)
-            loaders.append(loader)
-            rows.append(("BatchLoader compressed, fresh buffers", "0 workers", run))
-        for _, _, run in rows:  # warm-up: page cache, worker start, caches
-            run(99)
-        rates: list[list[float]] = [[] for _ in rows]
-        for r in range(args.rounds):
-            for k, (_, _, run) in enumerate(rows):
-                t = time.perf_counter()
-                count = run(r)
-                rates[k].append(count / (time.perf_counter() - t))
+        more, loaders = loader_rows(MotionDataset(store_path), shard_ds, args)
+        rates = measure(rows + more, args.rounds)
 
         cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-        sizes = f"store {size / 1e3:.1f} KB"
-        if not args.no_npz:
-            sizes += f", npz compressed {size_c / 1e3:.1f} KB, npz {size_u / 1e3:.0f} KB"
         lines = [
-            f"store: {what}: {n} samples; bytes/sample: {sizes}",
+            f"store: {what}: {n} samples; bytes/sample: store {size / 1e3:.1f} KB{npz_sizes}",
             f"{args.rounds} rounds x {args.batches} random batches of {BATCH}, uint8 "
             f"(C, H, W) + targets, {cpus} CPUs; samples/s (wall clock)",
             "",
             f"| {'method':40s} | {'procs':9s} | {'best':>7s} | {'median':>7s} |",
             f"|{'-' * 42}|{'-' * 11}|{'-' * 9}|{'-' * 9}|",
         ]
-        for (name, procs, _), rs in zip(rows, rates):
+        for (name, procs, _), rs in zip(rows + more, rates):
             lines.append(
                 f"| {name:40s} | {procs:9s} | {max(rs):7.0f} | {float(np.median(rs)):7.0f} |"
             )

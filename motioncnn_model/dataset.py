@@ -254,6 +254,11 @@ class SampleDataset(Dataset, ABC):
     def __len__(self) -> int:
         return int(self.indices.shape[0])
 
+    def summary_lines(self) -> list[str]:
+        """Lines worth showing when a run opens the dataset (e.g. what indexing shards
+        found and cost); none by default."""
+        return []
+
     def metadata(
         self, positions: Sequence[int] | np.ndarray | None = None
     ) -> dict[str, np.ndarray]:

@@ -47,22 +47,28 @@ and so do runs on any number of ranks, workers or with any batch size.
 from __future__ import annotations
 
 import contextlib
-import math
 import os
 import queue
 import threading
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Literal
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset, Sampler
+from torch.utils.data import DataLoader
 
 from motioncnn_model.augment import MIRROR_STREAM, FrameAugment, uniform
-from motioncnn_model.dataset import RasterSource, SampleDataset
+from motioncnn_model.dataset import SampleDataset
 from motioncnn_model.sampler import EpochBatchSampler
-from rasterkit.errors import RasterkitError
+from motioncnn_model.transport import (
+    SharedRing,
+    WorkerSource,
+    WorkItems,
+    _unpack_torch,  # noqa: F401 - re-exported for the tests of the GPU path
+    pack_masks,
+    unpack_masks,
+)
 
 __all__ = ["TRANSPORTS", "BatchLoader", "pack_masks", "resolve_device", "unpack_masks"]
 
@@ -77,160 +83,6 @@ def resolve_device(device: str | torch.device | None = "auto") -> torch.device:
     if device is None or (isinstance(device, str) and device == "auto"):
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     return torch.device(device)
-
-
-# --------------------------------------------------------------------------- transport
-
-
-def pack_masks(raster: np.ndarray, scratch: np.ndarray | None = None) -> dict[str, Any]:
-    """Bit-pack the channels of ``raster`` (B, C, H, W) uint8 that hold only 0 and 255
-    in this batch; the others stay dense. Lossless: :func:`unpack_masks` inverts it.
-    ``scratch`` (same size, uint8) avoids allocating a temporary."""
-    b, c, h, w = raster.shape
-    flat = raster.reshape(b, c, h * w)
-    if b:
-        tmp = scratch.reshape(-1)[: flat.size].reshape(flat.shape) if scratch is not None else None
-        # v - 1 (mod 256) is >= 254 exactly for v in {0, 255}.
-        low = np.subtract(flat, np.uint8(1), out=tmp).min(axis=2).min(axis=0)
-    else:
-        low = np.zeros(c, np.uint8)
-    binary = low >= 254
-    bits_ch = np.nonzero(binary)[0]
-    dense_ch = np.nonzero(~binary)[0]
-    bits = np.empty((b, len(bits_ch), -(-h * w // 8)), np.uint8)
-    for n, ch in enumerate(bits_ch.tolist()):
-        bits[:, n] = np.packbits(flat[:, ch], axis=-1)
-    return {
-        "shape": (b, c, h, w),
-        "bits_ch": bits_ch,
-        "dense_ch": dense_ch,
-        "bits": torch.from_numpy(bits),
-        "dense": torch.from_numpy(np.ascontiguousarray(raster[:, dense_ch])),
-    }
-
-
-def unpack_masks(
-    packed: Mapping[str, Any], device: torch.device | str = "cpu", out: np.ndarray | None = None
-) -> torch.Tensor:
-    """The uint8 (B, C, H, W) raster of :func:`pack_masks` output, built on ``device``
-    (on a GPU the unpacking runs there; pinned inputs are copied asynchronously). On the
-    CPU it is written into ``out`` if given."""
-    device = torch.device(device)
-    b, c, h, w = packed["shape"]
-    bits_ch, dense_ch = packed["bits_ch"], packed["dense_ch"]
-    if device.type == "cpu":
-        if out is None:
-            out = np.empty((b, c, h, w), np.uint8)
-        if len(dense_ch):
-            out[:, dense_ch] = packed["dense"].numpy()
-        if len(bits_ch):
-            u = np.unpackbits(packed["bits"].numpy(), axis=-1, count=h * w)
-            np.negative(u, out=u)  # 1 -> 255
-            out[:, bits_ch] = u.reshape(b, len(bits_ch), h, w)
-        return torch.from_numpy(out)
-    return _unpack_torch(packed, device)
-
-
-def _unpack_torch(packed: Mapping[str, Any], device: torch.device) -> torch.Tensor:
-    """:func:`unpack_masks` with torch ops on ``device`` (the GPU path)."""
-    b, c, h, w = packed["shape"]
-    bits_ch, dense_ch = packed["bits_ch"], packed["dense_ch"]
-    nb = device.type == "cuda"
-    out_t = torch.empty((b, c, h, w), dtype=torch.uint8, device=device)
-    if len(dense_ch):
-        index = torch.as_tensor(dense_ch, device=device)
-        out_t[:, index] = packed["dense"].to(device, non_blocking=nb)
-    if len(bits_ch):
-        bits = packed["bits"].to(device, non_blocking=nb)
-        shifts = torch.arange(7, -1, -1, dtype=torch.uint8, device=device)
-        u = (bits.unsqueeze(-1) >> shifts).bitwise_and_(1).mul_(255)
-        u = u.reshape(b, len(bits_ch), -1)[..., : h * w].reshape(b, len(bits_ch), h, w)
-        out_t[:, torch.as_tensor(bits_ch, device=device)] = u
-    return out_t
-
-
-class _WorkItems(Sampler):
-    """What the DataLoader hands its workers: ``(epoch, [batch, ...])``, one window of
-    the sampler's current epoch at a time, from its start batch."""
-
-    def __init__(self, sampler: EpochBatchSampler) -> None:
-        self.sampler = sampler
-
-    def __iter__(self) -> Iterator[tuple[int, list[list[int]]]]:
-        s = self.sampler
-        for window in s.windows(s.epoch, s.start):
-            yield s.epoch, [b.tolist() for b in window]
-
-    def __len__(self) -> int:
-        return len(self.sampler.windows(self.sampler.epoch, self.sampler.start))
-
-
-class _RasterSource(Dataset):
-    """What the DataLoader (and its workers) run: one work item (a window of batches of
-    dataset positions) -> one raster payload per batch for the main process."""
-
-    def __init__(self, rasters: RasterSource, indices: np.ndarray, transport: str):
-        self.rasters = rasters
-        self.indices = indices
-        self.transport = transport
-        self._buffers: tuple[np.ndarray, np.ndarray] | None = None
-
-    def __getstate__(self) -> dict[str, Any]:
-        return {**self.__dict__, "_buffers": None}
-
-    def __len__(self) -> int:
-        return len(self.indices)
-
-    def __getitem__(self, item: tuple[int, list[list[int]]]) -> list[dict[str, Any]]:
-        epoch, batches = item
-        gidx = [self.indices[np.asarray(b, dtype=np.int64)] for b in batches]
-        try:
-            return self._payloads(epoch, gidx)
-        except RasterkitError as exc:  # bad input (e.g. a corrupt shard record): say so
-            return [{"kind": "error", "index": gidx[0], "error": exc}]
-
-    def _payloads(self, epoch: int, gidx: list[np.ndarray]) -> list[dict[str, Any]]:
-        if self.transport == "compressed":
-            return [
-                {"kind": "compressed", "index": g, **self.rasters.fetch_compressed(g)} for g in gidx
-            ]
-        # All batches of the window are read in one call (a shard source parses each
-        # scene once), into one array: a new one for raw (it leaves this process), else
-        # reused buffers (only the packed copy leaves).
-        every = np.concatenate(gidx)
-        shape = (len(every), *self.rasters.shape)
-        if self.transport == "raw":
-            shared = _new_raster_tensor(shape)
-            raster = shared.numpy()
-        else:
-            if self._buffers is None or self._buffers[0].shape[0] < shape[0]:
-                self._buffers = (np.empty(shape, np.uint8), np.empty(shape, np.uint8))
-            raster = self._buffers[0][: shape[0]]
-        targets = self.rasters.read(every, raster, epoch)
-        out, lo = [], 0
-        for g in gidx:
-            hi = lo + len(g)
-            payload: dict[str, Any] = {"kind": self.transport, "index": g}
-            if targets is not None:
-                payload["targets"] = {k: v[lo:hi] for k, v in targets.items()}
-            if self.transport == "raw":
-                payload["raster"] = shared[lo:hi]
-            else:
-                payload.update(pack_masks(raster[lo:hi], self._buffers[1][lo:hi]))
-            out.append(payload)
-            lo = hi
-        return out
-
-
-def _new_raster_tensor(shape: tuple[int, ...]) -> torch.Tensor:
-    """A new uint8 tensor; inside a DataLoader worker in shared memory from the start (as
-    torch's ``default_collate`` makes its batches), so that handing it to the main
-    process sends a handle instead of copying the rasters into shared memory."""
-    empty = torch.empty(0, dtype=torch.uint8)
-    if torch.utils.data.get_worker_info() is None:
-        return torch.empty(shape, dtype=torch.uint8)
-    storage = empty._typed_storage()._new_shared(math.prod(shape), device="cpu")
-    return empty.new(storage).resize_(shape)
 
 
 class _HostBuffers:
@@ -388,28 +240,9 @@ class BatchLoader:
         self.background = background
         if self.mirror_p > 0:
             _check_mirror(dataset)
-        rasters = dataset.rasters
-        augment = FrameAugment(rotate_deg, shift_m, self.seed)
-        if augment.enabled:
-            rasters = rasters.augmented(augment)
         dataset.fields  # noqa: B018 - load targets before workers fork (shared copy-on-write)
-        self._source = _RasterSource(rasters, dataset.indices, self.transport)
-        # A worker holds a window of batches per work item: prefetch about `prefetch`
-        # batches per worker, in whole windows.
-        items = max(1, -(-self.prefetch // sampler.window))
-        self._loader = DataLoader(
-            self._source,
-            sampler=_WorkItems(sampler),
-            batch_size=None,
-            num_workers=self.num_workers,
-            collate_fn=_identity,
-            pin_memory=False,
-            prefetch_factor=items if self.num_workers else None,
-            persistent_workers=self.num_workers > 0,
-            timeout=timeout,
-            worker_init_fn=_worker_init if self.num_workers else None,
-            multiprocessing_context=multiprocessing_context if self.num_workers else None,
-        )
+        augment = FrameAugment(rotate_deg, shift_m, self.seed)
+        self._loader = self._data_loader(augment, timeout, multiprocessing_context)
         self._pool: ThreadPoolExecutor | None = None
         aliased = self.device.type == "cpu" and not normalize
         if reuse_buffers is None:
@@ -421,6 +254,37 @@ class BatchLoader:
         if reuse_buffers and not self.pin_memory:
             shape = (sampler.batch_size, *dataset.raster_shape)
             self._buffers = _HostBuffers(shape, self.prefetch + 2)
+
+    def _data_loader(
+        self, augment: FrameAugment, timeout: float, context: str | None
+    ) -> DataLoader:
+        """The DataLoader whose workers turn work items (windows of the sampler's
+        batches) into raster payloads, drawing from moved frames if ``augment`` is on."""
+        rasters = self.dataset.rasters
+        if augment.enabled:
+            rasters = rasters.augmented(augment)
+        workers = self.num_workers
+        # A worker holds a window of batches per work item: prefetch about `prefetch`
+        # batches per worker, in whole windows.
+        items = max(1, -(-self.prefetch // self.sampler.window))
+        self._ring: SharedRing | None = None
+        if self.transport == "raw":  # each worker's items in flight, one being drawn, one here
+            window = self.sampler.window * self.sampler.batch_size
+            self._ring = SharedRing(workers, items + 2, window, self.dataset.raster_shape)
+        self._source = WorkerSource(rasters, self.dataset.indices, self.transport, self._ring)
+        return DataLoader(
+            self._source,
+            sampler=WorkItems(self.sampler),
+            batch_size=None,
+            num_workers=workers,
+            collate_fn=_identity,
+            pin_memory=False,
+            prefetch_factor=items if workers else None,
+            persistent_workers=workers > 0,
+            timeout=timeout,
+            worker_init_fn=_worker_init if workers else None,
+            multiprocessing_context=context if workers else None,
+        )
 
     def __len__(self) -> int:
         return len(self.sampler)
@@ -481,9 +345,12 @@ class BatchLoader:
                 packed["bits"] = packed["bits"].pin_memory()
                 packed["dense"] = packed["dense"].pin_memory()
             out["packed"] = packed
-        else:
-            r = payload["raster"]
-            out["raster"] = r.pin_memory() if self.pin_memory else r
+        else:  # raw, in a ring buffer of the worker's: copied here, then released
+            handle, view = self._host_raster(len(gidx), stop)
+            view[...] = payload["raster"].numpy()
+            out["raster"], out["buffer"] = torch.from_numpy(view), handle
+            if "release" in payload and self._ring is not None:
+                self._ring.release(payload["release"], payload["raster"])
         if self.pin_memory:
             out["future_xy"] = out["future_xy"].pin_memory()
             out["future_valid"] = out["future_valid"].pin_memory()

@@ -138,6 +138,10 @@ class ShardDataset(SampleDataset):
     def __repr__(self) -> str:
         return f"<ShardDataset {len(self)} of {self.total} samples in {self.shards.url}>"
 
+    def summary_lines(self) -> list[str]:
+        """What indexing the shards found (samples, records, skips) and cost."""
+        return self.shards.summary_lines()
+
     def provenance(self) -> list[dict[str, Any]]:
         """The shards as one source: ``attrs`` are what a store converted from them
         records (spec, channels, options, every shard with its records and skips)."""

@@ -74,6 +74,9 @@ class TrainingLoop:
         )
         if t.resumed_from is not None:
             log.resumed(t.step, t.epoch)
+        for name, ds in (("train", t.train_set), ("val", t.val_set)):
+            for line in ds.summary_lines() if ds is not None else []:
+                log.note(f"{name}: {line}")
         old_handlers = self._install_stop_handlers()
         t.saved_step = t.step
         try:

@@ -31,6 +31,12 @@ class Rasterizer:
         self.background = np.array(
             [v for layer in self.layers for v in layer.background], dtype=np.uint8
         )
+        # Runs of channels with the same background value: one fill (a memset) each.
+        edges = np.flatnonzero(np.diff(self.background)) + 1
+        cuts = [0, *edges.tolist(), len(self.background)]
+        self._background_runs = [
+            (a, b, int(self.background[a])) for a, b in itertools.pairwise(cuts) if b > a
+        ]
 
     @property
     def n_channels(self) -> int:
@@ -59,7 +65,8 @@ class Rasterizer:
             out = np.empty((len(frames), self.n_channels, g.height, g.width), np.uint8)
         targets = range(len(frames)) if rows is None else [int(r) for r in rows]
         for r in targets:
-            out[r] = self.background[:, None, None]
+            for a, b, value in self._background_runs:
+                out[r, a:b].fill(value)
         if not frames:
             return out
         prepared = [layer.prepare(scene) for layer in self.layers]
