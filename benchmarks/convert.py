@@ -33,11 +33,19 @@ from rasterkit.womd import encode_example, iter_records, parse_example, write_re
 
 DEFAULT_REAL = Path(__file__).resolve().parents[2] / "shared/womd/motion_data_one_example.tfrecord"
 
+#: The 1e6 m boxes of ``--huge-boxes`` are beyond the default scene limits (a bad
+#: record, see rasterkit.validate): the benchmark lets them through to time drawing them.
+HUGE_BOX_LIMITS = ["max_box_size=inf"]
+
 
 def _run(name: str, shard: str, out: Path, preset: str, selection: str) -> dict:
     if out.exists():
         shutil.rmtree(out)
-    options = ConvertOptions(spec=get_preset(preset), selection=selection)
+    options = ConvertOptions(
+        spec=get_preset(preset),
+        selection=selection,
+        scene_limits=HUGE_BOX_LIMITS if name.startswith("1e6m") else [],
+    )
     t0 = time.perf_counter()
     summary = convert([shard], str(out), options, executor=ProcessExecutor(1))
     wall = time.perf_counter() - t0

@@ -22,7 +22,8 @@ broken framing (CRC, truncation)          the shard fails, naming shard and reco
 bad record (not an Example or Scenario,   fails the shard by default; with
 of the other format than its shard's,     ``skip_bad_records`` it is skipped and
 missing feature or field, wrong length,   counted by reason
-NaN/inf)
+NaN/inf; a value beyond the scene limits
+of :mod:`rasterkit.validate`)
 empty roadgraph                           not an error: the map channels stay empty
 scene with no agent to predict            skipped and counted
 selected agent invalid at current step    skipped and counted
@@ -40,6 +41,7 @@ import time
 from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
+from functools import cached_property
 from typing import Any
 
 import fsspec
@@ -69,6 +71,7 @@ from rasterkit.store import part_name as make_part_name
 from rasterkit.store.format import committed_parts
 from rasterkit.store.location import Location
 from rasterkit.store.lock import StoreLock
+from rasterkit.validate import SceneLimits, validate_scene
 from rasterkit.womd import iter_records, resolve_inputs
 from rasterkit.womd.features import ROADGRAPH_SAMPLES
 from rasterkit.womd.formats import INPUT_FORMATS, ShardFormat
@@ -121,6 +124,14 @@ class ConvertOptions:
         "(broken framing always fails it).",
         resumable=False,
     )
+    scene_limits: list[str] = option(  # noqa: RUF009
+        default_factory=list,
+        help="Change a plausibility limit, NAME=VALUE (repeatable), e.g. max_coordinate=1e6; "
+        "a scene beyond one is a bad record (limits: docs/user-guide.md, Bad input).",
+        flag="scene-limit",
+        metavar="NAME=VALUE",
+        resumable=False,
+    )
     raster_codec: str = option(
         DEFAULT_RASTER_CODEC,
         help="Raster codec (see docs/store-format.md).",
@@ -136,6 +147,12 @@ class ConvertOptions:
             raise ValueError(f"selection must be one of {', '.join(SELECTIONS)}")
         if self.limit is not None and self.limit < 1:
             raise ValueError("limit must be >= 1")
+        _ = self.limits  # a bad NAME=VALUE fails here
+
+    @cached_property
+    def limits(self) -> SceneLimits:
+        """The :class:`~rasterkit.validate.SceneLimits` of ``scene_limits``."""
+        return SceneLimits().with_overrides(self.scene_limits)
 
     @classmethod
     def declared(cls) -> tuple[DeclaredOption, ...]:
@@ -147,11 +164,14 @@ class ConvertOptions:
 
         ``input_format`` only where it is not ``"auto"``: stores of the default run are
         recorded as before the option existed (and such older stores resume); the
-        format each shard had is in its source's provenance (:class:`ShardResult`)."""
+        format each shard had is in its source's provenance (:class:`ShardResult`).
+        ``scene_limits`` likewise only where some are given."""
         d = asdict(self)
         d.pop("spec")
         if d["input_format"] == "auto":
             del d["input_format"]
+        if not d["scene_limits"]:
+            del d["scene_limits"]
         return d
 
 
@@ -329,15 +349,19 @@ def _parse_or_skip(
     warnings: list[str],
     shard: ShardFormat | None = None,
 ) -> Scene | None:
-    """The record's scene; None for a bad record skipped by ``skip_bad_records`` (counted
-    in ``skipped``, the first 20 messages kept in ``warnings``). Broken framing always
-    raises. ``shard`` holds the shard's record format from record to record (see
+    """The record's scene, checked against ``options.limits``
+    (:func:`~rasterkit.validate.validate_scene`); None for a bad record (one that does
+    not parse or breaks a limit) skipped by ``skip_bad_records`` (counted in
+    ``skipped`` by error class, the first 20 messages kept in ``warnings``). Broken
+    framing always raises. ``shard`` holds the shard's record format from record to record (see
     :class:`~rasterkit.womd.formats.ShardFormat`); without it the record is read in
     ``options.input_format`` on its own (``auto``: detected)."""
     if shard is None:
         shard = ShardFormat(options.input_format, version=options.version, source=source)
     try:
-        return shard.parse(raw, index)
+        scene = shard.parse(raw, index)
+        validate_scene(scene, options.limits, source=source, index=index)
+        return scene
     except CorruptRecordError:
         raise
     except RecordError as exc:

@@ -177,6 +177,7 @@ def samples_key(options: ConvertOptions) -> dict[str, Any]:
         "limit": options.limit,
         "version": options.version,
         "skip_bad_records": options.skip_bad_records,
+        "scene_limits": options.scene_limits,  # which records pass validate_scene
         "geometry": options.spec.geometry.to_dict(),
     }
 

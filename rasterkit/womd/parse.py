@@ -36,8 +36,9 @@ NaN/inf in a scene float (x, y, bbox_yaw,        ``FeatureValueError`` (names th
 length, width, velocity_x/y) of a VALID agent    agent slot and step)
 state, in x/y of a VALID roadgraph sample, or
 in x/y of a VALID traffic-light state
-NaN/inf id or type of an agent with a valid      ``FeatureValueError``
-step
+NaN/inf id or type of an agent with a valid      ``FeatureValueError`` (names the
+step, or one that is not an integer or not       feature and agent slot): a cast would
+within int64 (1.5, 2.5, 1e20, 2**63)             change it
 ``scenario/id`` not UTF-8                        ``FeatureValueError``
 NaN/inf/-1 padding in INVALID entries            ignored (kept as-is; consult ``valid``)
 non-finite values of features the scene does     ignored (z, height, speed, vel_yaw, dir,
@@ -52,8 +53,13 @@ agent type unset/other, flags outside {0, 1}     kept; a flag counts as set when
 ===============================================  =========================================
 
 Agents keep all 128 WOMD slots (slot order of the record, padding slots included)
-so that slot indices match the TF features; ids of never-valid padding slots that
-are not finite become -1.
+so that slot indices match the TF features; ids and types of never-valid padding
+slots that are not integers int64 holds exactly (NaN, 1.5, 1e20) become -1.
+
+Values that parse but no real scene has (a target at x = 1e30, a box of 0 m, a yaw
+of 1e30, duplicate ids, a type outside WOMD's codes, a scenario id with a NUL) are
+:func:`rasterkit.validate.validate_scene`'s to reject; the conversion calls it on
+every scene.
 """
 
 from __future__ import annotations
@@ -468,6 +474,10 @@ def _check_agent_finite(
         )
 
 
+#: 2**63: the first float beyond int64 (float32 holds it exactly).
+_TWO_63 = float(2**63)
+
+
 def _agent_scalar(
     features: dict[str, np.ndarray],
     name: str,
@@ -475,19 +485,26 @@ def _agent_scalar(
     source: str | None,
     index: int | None,
 ) -> np.ndarray:
+    """An integer feature stored as float (``state/id``, ``state/type``) as int64.
+
+    The value of an agent with valid states must be an integer that int64 holds
+    exactly: NaN/inf, 1.5, 1e20 or 2**63 raise :class:`FeatureValueError` (a cast
+    would change them). Never-valid padding slots holding such values get -1."""
     values = features[name]
-    finite = np.isfinite(values)
-    bad = any_valid & ~finite
+    exact = (np.abs(values) < _TWO_63) & (np.floor(values) == values)  # False for NaN
+    bad = any_valid & ~exact
     if bad.any():
         slot = int(np.flatnonzero(bad)[0])
+        value, where = values[slot], f"in {name} at agent slot {slot} (an agent with valid states)"
+        if not np.isfinite(value):
+            message = f"non-finite value {value!s} {where}"
+        else:
+            why = "beyond the int64 range" if abs(float(value)) >= _TWO_63 else "not an integer"
+            message = f"value {value!s} {where} is {why}: a cast to int64 would change it"
         raise FeatureValueError(
-            f"non-finite value {values[slot]} in {name} at agent slot {slot} "
-            "(an agent with valid states)",
-            source,
-            index,
-            feature=name,
+            f"{message}; {int(bad.sum())} such value(s)", source, index, feature=name
         )
-    return np.where(finite, values, -1).astype(np.int64)
+    return np.where(exact, values, -1).astype(np.int64)
 
 
 def _agents(features: dict[str, np.ndarray], source: str | None, index: int | None) -> Agents:

@@ -73,12 +73,24 @@ velocity_x/y of a valid state of an agent in a     track, step and field)
 slot (or in x/y at step 10 of any valid track:
 the sort key), in a roadgraph sample's x/y, in a
 polygon vertex (v1.2 sampling), in a stop point
-of a traffic-light slot; ``scenario_id`` not UTF-8
+of a traffic-light slot; ``scenario_id`` not UTF-8;
+the id of a track in a slot that float32 (the
+precision of ``state/id``) does not hold exactly
+(beyond 2**24, e.g. 2**24 + 1)
+``object_type`` outside the enum (e.g. 300)        ignored, as protobuf and Waymo's
+                                                   converter read a proto2 closed enum;
+                                                   a track with no known type is
+                                                   ``TYPE_UNSET``: its states invalid
 no tracks to predict, fewer than 128 tracks        a normal Scene (Waymo's converter
                                                    makes no example without a modeled
                                                    agent; sample selection decides here)
 unknown fields, lidar, camera tokens               ignored
 =================================================  ======================================
+
+Values that parse but no real scene has (negative or duplicate ids, a box of 0 m,
+coordinates of 1e30, a scenario id with a NUL...) are
+:func:`rasterkit.validate.validate_scene`'s to reject; the conversion calls it on
+every scene.
 
 A testing-split Scenario (11 steps: history and current only) gives a Scene whose
 future is invalid, as the converter pads it. Scenario timestamps are not part of
@@ -473,6 +485,7 @@ def _agents(d: _Decoded, conv: ScenarioConversion, source: str | None, index: in
         )
     used = slots >= 0
     rows = np.where(used, slots, 0)
+    slot_ids = _float32_ids(ids, rows, used, source, index)
     interest = np.zeros(n_tracks, bool)
     for object_id in d.ooi.tolist():
         match = np.flatnonzero(ids == object_id)
@@ -485,12 +498,33 @@ def _agents(d: _Decoded, conv: ScenarioConversion, source: str | None, index: in
         width=width,
         heading=heading,
         velocity=velocity,
-        id=np.where(used, ids[rows].astype(np.float32), np.float32(-1)).astype(np.int64),
+        id=np.where(used, slot_ids, np.float32(-1)).astype(np.int64),
         type=np.where(used, types[rows], -1).astype(np.int64),
         tracks_to_predict=used & (np.arange(n_slots) < len(modeled)),
         objects_of_interest=used & interest[rows],
         is_sdc=used & (rows == sdc),
     )
+
+
+def _float32_ids(
+    ids: np.ndarray, rows: np.ndarray, used: np.ndarray, source: str | None, index: int | None
+) -> np.ndarray:
+    """The track ids of the slots as float32 (the precision of ``state/id``, as in
+    Waymo's converter); :class:`FieldValueError` for an id that float32 does not hold
+    exactly (some beyond 2**24 in magnitude, e.g. 2**24 + 1), which the cast would change."""
+    slot_ids = ids[rows].astype(np.float32)
+    changed = used & (slot_ids.astype(np.int64) != ids[rows])
+    if changed.any():
+        track = int(rows[np.flatnonzero(changed)[0]])
+        field = f"tracks[{track}].id"
+        raise FieldValueError(
+            f"track id {int(ids[track])} in {field} is not exactly a float32 (the precision "
+            f"of the scene's state/id): the cast would make it {int(np.float32(ids[track]))}",
+            source,
+            index,
+            feature=field,
+        )
+    return slot_ids
 
 
 def _traffic_lights(

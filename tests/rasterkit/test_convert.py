@@ -303,6 +303,7 @@ def test_cli_options_are_made_from_the_conversion_options(shards, tmp_path):
         "limit": "--limit",
         "version": "--womd-version",
         "skip_bad_records": "--skip-bad-records",
+        "scene_limits": "--scene-limit",
         "raster_codec": "--codec",
         "shard_samples": None,  # not on the command line
     }
