@@ -29,6 +29,20 @@ def _split_authors(value: str) -> list[str]:
     return authors
 
 
+def _warn_unless_tracks_to_predict(store: Any, n_objects: int, n_scenarios: int) -> None:
+    """The challenge scores the tracks to predict (at most 8 a scenario): say so where the
+    samples were selected otherwise (``--select all`` or ``objects_of_interest``)."""
+    selection = (store.attrs.get("options") or {}).get("selection", "tracks_to_predict")
+    if selection != "tracks_to_predict":
+        click.echo(
+            f"warning: the samples were selected with --select {selection}: the submission "
+            f"holds {n_objects} objects in {n_scenarios} scenarios, where the challenge wants "
+            "each scenario's tracks to predict (at most 8); convert (or read the shards) "
+            "with the default --select tracks_to_predict for a submission",
+            err=True,
+        )
+
+
 @click.command("submit", context_settings=CONTEXT)
 @store_option
 @predictions_option()
@@ -140,4 +154,5 @@ def submit_command(
         f"{len(msg.scenario_predictions)} scenarios, {n_objects} objects; "
         f"{len(paths) - 1} serialized file(s) in {out}"
     )
+    _warn_unless_tracks_to_predict(store, n_objects, len(msg.scenario_predictions))
     click.echo(f"upload: {paths[-1]}")

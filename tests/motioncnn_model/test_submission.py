@@ -389,6 +389,7 @@ def test_cli_submit_writes_the_tarball(store, preds, tmp_path):
     result = CliRunner().invoke(submit_command, args)
     assert result.exit_code == 0, result.output
     assert "8 scenarios, 56 objects" in result.output
+    assert "warning" not in result.output  # the default selection: the tracks to predict
     msg = sub.read_submission(tmp_path / "sub" / "submission.tar.gz")
     assert list(msg.authors) == ["A. Author", "B. Author"] and msg.num_model_parameters == "23M"
     assert not msg.uses_public_model_pretraining
@@ -403,3 +404,24 @@ def test_cli_submit_writes_the_tarball(store, preds, tmp_path):
     help_text = CliRunner().invoke(submit_command, ["--help"]).output
     for option in ("--account-name", "--method-name", "--authors", "--affiliation", "--shards"):
         assert option in help_text
+
+
+def test_cli_submit_warns_when_the_samples_are_not_the_tracks_to_predict(tmp_path):
+    from rasterkit_cli.rasterkit import main as rasterkit
+
+    everyone = tmp_path / "all.zarr"
+    result = CliRunner().invoke(
+        rasterkit, ["convert", "--example", str(everyone), "--select", "all", "-j", "1", "-q"]
+    )
+    assert result.exit_code == 0, result.output
+    from rasterkit.store import open_store
+
+    store = open_store(str(everyone))
+    np.savez(tmp_path / "p.npz", **predictions_from_store(store))
+    args = ["--store", str(everyone), "--predictions", str(tmp_path / "p.npz")]
+    args += ["--out", str(tmp_path / "sub"), "--account-name", "a@b.c", "--method-name", "m"]
+    args += ["--authors", "A", "--affiliation", "X"]
+    result = CliRunner().invoke(submit_command, args)
+    assert result.exit_code == 0, result.output
+    assert "warning: the samples were selected with --select all" in result.output
+    assert f"{len(store)} objects" in result.output
