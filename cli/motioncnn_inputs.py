@@ -4,8 +4,8 @@ Each works on a converted store or on TFRecord shards rasterized on the fly, and
 ``evaluate``, ``submit``, ``visualize``) on the predictions made on them: ``--store``
 (one store, or shards: paths, globs, directories, fsspec URLs; repeatable for shards),
 the conversion's options for shards (:func:`shard_options`: ``--preset``, ``--layers``,
-``--param``, ``--select``, ``--limit``, ``--womd-version``, ``--skip-bad-records``,
-declared once in :class:`~rasterkit.presets.SpecOptions` and
+``--param``, ``--select``, ``--limit``, ``--womd-version``, ``--input-format``,
+``--skip-bad-records``, declared once in :class:`~rasterkit.presets.SpecOptions` and
 :class:`~rasterkit.convert.ConvertOptions`) and ``--predictions`` (the ``.npz`` that
 ``motioncnn predict`` writes, or any model's predictions with the same keys) are declared
 here once, with the functions that open them; :func:`load_predictions` is also where
@@ -56,11 +56,12 @@ store_option: Callable[[F], F] = click.option(
 
 
 #: The options of reading TFRecord shards, as the training options offer them.
-READ_FIELDS = (*SPEC_FIELDS, "selection", "limit", "version", "skip_bad_records")
+READ_FIELDS = (*SPEC_FIELDS, "selection", "limit", "version", "input_format", "skip_bad_records")
 
 #: The conversion's options for TFRecord shard input (``--preset``, ``--layers``,
-#: ``--param``, ``--select``, ``--limit``, ``--womd-version``, ``--skip-bad-records``), as
-#: :class:`~motioncnn_model.config.TrainConfig` offers them (declared once, in
+#: ``--param``, ``--select``, ``--limit``, ``--womd-version``, ``--input-format``,
+#: ``--skip-bad-records``), as :class:`~motioncnn_model.config.TrainConfig` offers them
+#: (declared once, in
 #: :class:`~rasterkit.presets.SpecOptions` and :class:`~rasterkit.convert.ConvertOptions`).
 shard_options: Callable[[F], F] = config_options(TrainConfig, only=READ_FIELDS)
 
@@ -104,6 +105,7 @@ def convert_options(
         selection=values["selection"],
         limit=values["limit"],
         version=values["version"],
+        input_format=values["input_format"],
         skip_bad_records=values["skip_bad_records"],
     )
 

@@ -14,8 +14,8 @@ is a path, and whether a resumed run may change it). From that one declaration:
 
 Adding an option is one new field here (and the code that uses it). The options of
 TFRecord shard input (``--preset``, ``--layers``, ``--param``, ``--select``, ``--limit``,
-``--womd-version``, ``--skip-bad-records``) are the conversion's, offered here with
-:func:`~rasterkit.options.option_like` (declared once, in
+``--womd-version``, ``--input-format``, ``--skip-bad-records``) are the conversion's,
+offered here with :func:`~rasterkit.options.option_like` (declared once, in
 :class:`~rasterkit.presets.SpecOptions` and :class:`~rasterkit.convert.ConvertOptions`);
 :meth:`TrainConfig.convert_options` turns them into the conversion's options.
 """
@@ -86,6 +86,7 @@ class TrainConfig:
     selection: str = option_like(ConvertOptions, "selection", help_prefix=_SHARDS)
     limit: int | None = option_like(ConvertOptions, "limit", help_prefix=_SHARDS)
     version: str | None = option_like(ConvertOptions, "version", help_prefix=_SHARDS)
+    input_format: str = option_like(ConvertOptions, "input_format", help_prefix=_SHARDS)
     skip_bad_records: bool = option_like(ConvertOptions, "skip_bad_records", help_prefix=_SHARDS)
     shuffle_window: int = option(
         DEFAULT_WINDOW,
@@ -214,6 +215,7 @@ class TrainConfig:
             selection=self.selection,
             limit=self.limit,
             version=self.version,
+            input_format=self.input_format,
             skip_bad_records=self.skip_bad_records,
         )
 
@@ -234,6 +236,7 @@ SHARD_OPTIONS: tuple[str, ...] = (
     "selection",
     "limit",
     "version",
+    "input_format",
     "skip_bad_records",
     "shuffle_window",
     "aug_rotate",

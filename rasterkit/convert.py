@@ -114,7 +114,7 @@ class ConvertOptions:
     input_format: str = option(
         "auto",
         help="Record format of the input shards: tf_example, scenario, or auto "
-        "(detected per shard on its first record) [auto].",
+        "(detected per shard, on its first record).",
         choices=INPUT_FORMATS,
         resumable=False,
     )

@@ -20,7 +20,9 @@ Both are cached where a rerun finds them (:func:`cache_root`: ``$RASTERKIT_CACHE
 else the user's cache directory), one directory per shard keyed by its path, size and
 modification time (so a changed shard is indexed again), holding ``offsets.npy`` and
 one ``samples-KEY.npz`` per set of options (selection, record limit, WOMD version,
-bad-record policy, geometry; the layers do not change which samples there are).
+input format, bad-record policy, geometry; the layers do not change which samples
+there are). Shards of either record format are read (each shard's format held from
+its first record, as the conversion does).
 Files are written atomically; an unwritable cache only costs the passes again.
 """
 
@@ -48,6 +50,7 @@ from rasterkit.presets import RasterSpec
 from rasterkit.rasterize import Rasterizer
 from rasterkit.samples import sample_arrays, select_agents
 from rasterkit.store.format import SCHEMA, SMALL_SAMPLE_FIELDS
+from rasterkit.womd.formats import ShardFormat
 from rasterkit.womd.tfrecord import is_url, iter_records, record_offsets
 
 __all__ = [
@@ -176,6 +179,7 @@ def samples_key(options: ConvertOptions) -> dict[str, Any]:
         "selection": options.selection,
         "limit": options.limit,
         "version": options.version,
+        "input_format": options.input_format,
         "skip_bad_records": options.skip_bad_records,
         "scene_limits": options.scene_limits,  # which records pass validate_scene
         "geometry": options.spec.geometry.to_dict(),
@@ -195,11 +199,12 @@ def _parse_pass(source: str, options: ConvertOptions) -> dict[str, Any]:
     scenario_id: list[str] = []
     scene_record: list[int] = []
     records = 0
+    shard = ShardFormat(options.input_format, version=options.version, source=source)
     for index, raw in iter_records(source):
         if options.limit is not None and index >= options.limit:
             break
         records += 1
-        scene = _parse_or_skip(raw, source, index, options, skipped, warnings)
+        scene = _parse_or_skip(raw, source, index, options, skipped, warnings, shard)
         if scene is None:
             continue
         chosen = select_agents(scene, options.selection)

@@ -23,7 +23,13 @@ from rasterkit.womd.features import (
     feature_names,
     feature_specs,
 )
-from rasterkit.womd.formats import UnknownFormatError, detect_format, parse_record
+from rasterkit.womd.formats import (
+    FormatMismatchError,
+    ShardFormat,
+    UnknownFormatError,
+    detect_format,
+    parse_record,
+)
 from rasterkit.womd.parse import (
     FeatureError,
     FeatureKindError,
@@ -84,6 +90,7 @@ __all__ = [
     "FeatureValueError",
     "FieldLengthError",
     "FieldValueError",
+    "FormatMismatchError",
     "MissingFeatureError",
     "MissingFieldError",
     "NoInputError",
@@ -91,6 +98,7 @@ __all__ = [
     "NotAnExampleError",
     "ScenarioConversion",
     "ScenarioFieldError",
+    "ShardFormat",
     "TFRecordWriter",
     "UnknownFormatError",
     "converted_features",

@@ -5,7 +5,9 @@ records, read by :func:`rasterkit.womd.parse.parse_scene`) and ``scenario`` shar
 (``waymo.open_dataset.Scenario`` protos, read by
 :func:`rasterkit.womd.scenario.parse_scenario`). :func:`detect_format` tells them
 apart from the record bytes alone, and :func:`parse_record` reads either into the
-same :class:`~rasterkit.scene.Scene`.
+same :class:`~rasterkit.scene.Scene`. :class:`ShardFormat` holds one shard to one
+format (detected on its first record, or given), as the conversion and the shard
+loader read shards.
 
 How detection decides (only the top-level wire fields are looked at, and at most
 the first :data:`MAX_FIELDS` of them, so it costs microseconds):
@@ -37,15 +39,20 @@ from typing import Literal
 
 from rasterkit.errors import RecordError
 from rasterkit.scene import Scene
+from rasterkit.womd.features import normalize_version
 from rasterkit.womd.parse import parse_scene
-from rasterkit.womd.scenario import parse_scenario
+from rasterkit.womd.scenario import DEFAULT_VERSION, parse_scenario
 
-__all__ = ["FORMATS", "MAX_FIELDS", "RecordFormat", "UnknownFormatError", "detect_format"]
+__all__ = ["FORMATS", "INPUT_FORMATS", "MAX_FIELDS", "FormatMismatchError", "RecordFormat"]
+__all__ += ["ShardFormat", "UnknownFormatError", "conversion_version", "detect_format"]
 __all__ += ["parse_record"]
 
 RecordFormat = Literal["tf_example", "scenario"]
 #: The record formats, as :func:`detect_format` names them.
 FORMATS: tuple[str, ...] = ("tf_example", "scenario")
+#: What a reader may be told a shard holds: a format, or ``"auto"`` (detected).
+INPUT_FORMATS: tuple[str, ...] = ("auto", *FORMATS)
+_FORMAT_NAMES = {"tf_example": "tf.Example", "scenario": "Scenario"}
 #: The most top-level fields :func:`detect_format` reads before deciding.
 MAX_FIELDS = 16
 
@@ -68,6 +75,11 @@ _SCENARIO_FIELDS = {
 
 class UnknownFormatError(RecordError):
     """A record that is neither a tf.Example nor a Scenario."""
+
+
+class FormatMismatchError(RecordError):
+    """A record of the other format than its shard's (detected on the shard's first
+    record, or given): a bad record, as one that does not parse."""
 
 
 def _varint(raw: bytes, pos: int, end: int) -> tuple[int, int]:
@@ -180,3 +192,82 @@ def parse_record(
     if format == "scenario":
         return parse_scenario(raw, source, index, version=version)
     raise ValueError(f"format must be 'auto', 'tf_example' or 'scenario', got {format!r}")
+
+
+class ShardFormat:
+    """The record format of one shard, held for all of its records.
+
+    ``format="auto"``: the first record that :func:`detect_format` decides (the
+    shard's first record, unless that one is bad) sets the shard's format; every later
+    record is parsed in it, and a record of the other format is a
+    :class:`FormatMismatchError`. ``"tf_example"``/``"scenario"``: every record is
+    parsed in that format, with no detection; a record that fails to parse and is
+    detected to be of the other format is a :class:`FormatMismatchError` that says so.
+    Detection thus costs one look at the first record (microseconds) and nothing on
+    the records that parse. ``version`` is :func:`parse_record`'s.
+    """
+
+    def __init__(
+        self, format: str = "auto", *, version: str | None = None, source: str | None = None
+    ) -> None:
+        if format not in INPUT_FORMATS:
+            raise ValueError(f"format must be one of {', '.join(INPUT_FORMATS)}, got {format!r}")
+        self.given = format
+        self.version = version
+        self.source = source
+        #: The shard's format, once known (at once when given).
+        self.format: str | None = None if format == "auto" else format
+        #: The record it was detected on (None when given, or not yet known).
+        self.detected_at: int | None = None
+
+    def parse(self, raw: bytes, index: int) -> Scene:
+        """Record ``index`` of the shard as a Scene (raises a
+        :class:`~rasterkit.errors.RecordError` naming shard and record)."""
+        if self.format is None:
+            self.format = detect_format(raw, source=self.source, index=index)
+            self.detected_at = index
+        try:
+            return parse_record(
+                raw, format=self.format, source=self.source, index=index, version=self.version
+            )
+        except RecordError as exc:
+            mismatch = self._mismatch(raw, index)
+            if mismatch is None:
+                raise
+            raise mismatch from exc
+
+    def _mismatch(self, raw: bytes, index: int) -> FormatMismatchError | None:
+        """The error for a record of another format than the shard's, if it is one."""
+        try:
+            actual = detect_format(raw)
+        except UnknownFormatError:
+            return None
+        if actual == self.format:
+            return None
+        held = _FORMAT_NAMES[self.format or ""]
+        if self.detected_at is not None:
+            why = (
+                f"record is a {_FORMAT_NAMES[actual]}, but this shard holds {held} records "
+                f"(detected on record {self.detected_at}); a shard holds one format"
+            )
+        else:
+            why = (
+                f"record is a {_FORMAT_NAMES[actual]}, not a {held} (--input-format "
+                f"{self.given} was given): use --input-format {actual} or auto"
+            )
+        return FormatMismatchError(why, self.source, index)
+
+    def provenance(self) -> dict[str, str]:
+        """What a store records of the shard's format: ``{"format": "scenario",
+        "womd_version": V}`` (the conversion rules followed) for Scenario shards,
+        nothing for tf.Example shards (as before Scenario input existed) or a shard
+        whose format never became known."""
+        if self.format != "scenario":
+            return {}
+        return {"format": "scenario", "womd_version": conversion_version(self.version)}
+
+
+def conversion_version(version: str | None) -> str:
+    """The WOMD version whose Scenario conversion :func:`parse_record` follows for
+    ``version`` (None: :data:`~rasterkit.womd.scenario.DEFAULT_VERSION`), normalized."""
+    return normalize_version(DEFAULT_VERSION if version is None else version)

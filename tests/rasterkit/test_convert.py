@@ -302,6 +302,7 @@ def test_cli_options_are_made_from_the_conversion_options(shards, tmp_path):
         "selection": "--select",
         "limit": "--limit",
         "version": "--womd-version",
+        "input_format": "--input-format",
         "skip_bad_records": "--skip-bad-records",
         "scene_limits": "--scene-limit",
         "raster_codec": "--codec",
