@@ -1,14 +1,12 @@
 """Evaluation of saved predictions on a store: op inputs, matching, metrics, report, CLI.
 
-The helpers at the top (a converted synthetic store, predictions built from a store's own
-ground truth) are also used by test_submission.py and test_visualize.py.
+The converted stores and the predictions built from a store's own ground truth are
+fixtures of conftest.py, shared with test_submission.py and test_visualize.py.
 """
 
 from __future__ import annotations
 
 import json
-import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -27,116 +25,21 @@ from motioncnn_model.evaluate import (
     subsample_2hz,
 )
 from motioncnn_model.metrics import REPORTED_OBJECT_TYPES, MetricsConfig, motion_metrics
-from rasterkit.store import open_store
 from rasterkit_cli.motioncnn_evaluate import evaluate_command
 
 STEPS = [sc.measurement_step for sc in MetricsConfig().step_configurations]
-
-
-# ------------------------------------------------------------------------------ helpers
-
-
-def convert_store(tmp_path_factory: pytest.TempPathFactory, name: str, args: list[str]) -> Path:
-    """Convert once per test session (shared by the test modules) and return the path."""
-    from rasterkit_cli.rasterkit import main as rasterkit
-
-    path = tmp_path_factory.getbasetemp() / name
-    if not (path / "zarr.json").exists():
-        result = CliRunner().invoke(rasterkit, ["convert", *args, str(path), "-j", "1", "-q"])
-        assert result.exit_code == 0, result.output
-    return path
-
-
-def example_store(tmp_path_factory: pytest.TempPathFactory):
-    """The synthetic example store (8 scenarios, 56 agents over 2 parts)."""
-    return open_store(convert_store(tmp_path_factory, "example.zarr", ["--example"]))
-
-
-def real_store(tmp_path_factory: pytest.TempPathFactory, record: Path):
-    """The store of the real WOMD record (one scenario, 8 agents)."""
-    return open_store(convert_store(tmp_path_factory, "real.zarr", [str(record)]))
-
-
-def rotation(yaw: float) -> np.ndarray:
-    """R(yaw), so that world = R(yaw) local + current_xy."""
-    c, s = math.cos(yaw), math.sin(yaw)
-    return np.array([[c, -s], [s, c]])
-
-
-def to_world(store, local: np.ndarray) -> np.ndarray:
-    """Agent-frame modes ``(N, K, 80, 2)`` of every store sample in world coordinates."""
-    f = store.sample_fields
-    out = np.empty(local.shape, np.float64)
-    for i in range(len(store)):
-        out[i] = local[i] @ rotation(float(f["yaw"][i])).T + f["current_xy"][i]
-    return out.astype(np.float32)
-
-
-def gt_future_world(store) -> tuple[np.ndarray, np.ndarray]:
-    """The store's own ground-truth futures ``(N, 80, 2)`` (world) and validity ``(N, 80)``."""
-    xy = np.empty((len(store), 80, 2), np.float32)
-    valid = np.empty((len(store), 80), bool)
-    for i in range(len(store)):
-        scene = store.get_sample_scene(i)
-        xy[i] = scene["gt_trajectory"][scene["agent_slot"], 11:, :2]
-        valid[i] = scene["gt_valid"][scene["agent_slot"], 11:]
-    return xy, valid
-
-
-def predictions_from_store(
-    store,
-    *,
-    offsets: np.ndarray | None = None,
-    confidences: np.ndarray | None = None,
-    k: int = 6,
-) -> dict[str, np.ndarray]:
-    """Predictions dict (the keys ``motioncnn predict`` saves) from the store's own ground
-    truth: mode m = GT future + ``offsets[m]`` (world metres, (K, 80, 2) or (K, 2));
-    default: mode 0 exact, the others 10 m, 20 m, ... off in x."""
-    f = store.sample_fields
-    gt, _ = gt_future_world(store)
-    if offsets is None:
-        offsets = np.zeros((k, 2))
-        offsets[:, 0] = 10.0 * np.arange(k)
-    offsets = np.asarray(offsets, np.float64)
-    if offsets.ndim == 2:
-        offsets = np.broadcast_to(offsets[:, None, :], (offsets.shape[0], 80, 2))
-    k = offsets.shape[0]
-    world = (gt[:, None].astype(np.float64) + offsets[None]).astype(np.float32)
-    if confidences is None:
-        confidences = np.full(k, 0.02)
-        confidences[0] = 0.9
-    conf = np.broadcast_to(np.asarray(confidences, np.float32), (len(store), k)).copy()
-    local = np.empty_like(world)
-    for i in range(len(store)):
-        rot = rotation(float(f["yaw"][i]))
-        local[i] = (world[i] - f["current_xy"][i]) @ rot
-    return {
-        "confidences": conf,
-        "trajectories": local,
-        "trajectories_world": world,
-        "object_id": f["object_id"].copy(),
-        "scenario_id": f["scenario_id"].copy(),
-        "agent_type": f["agent_type"].copy(),
-    }
-
-
-def shuffled(preds: dict[str, np.ndarray], seed: int = 0) -> dict[str, np.ndarray]:
-    """The same predictions with their rows in a random order."""
-    perm = np.random.default_rng(seed).permutation(len(preds["object_id"]))
-    return {k: v[perm] for k, v in preds.items()}
 
 
 # ----------------------------------------------------------------------------- fixtures
 
 
 @pytest.fixture(scope="module")
-def store(tmp_path_factory):
-    return example_store(tmp_path_factory)
+def store(example_store):
+    return example_store
 
 
 @pytest.fixture(scope="module")
-def preds(store):
+def preds(predictions_from_store, store):
     return predictions_from_store(store)
 
 
@@ -246,7 +149,7 @@ def test_subsample_2hz_takes_future_indices_4_9_to_79():
         subsample_2hz(x[:16])
 
 
-def test_predictions_are_matched_by_ids_not_position(store, preds):
+def test_predictions_are_matched_by_ids_not_position(shuffled, store, preds):
     a = evaluation_inputs(store, preds)
     b = evaluation_inputs(store, shuffled(preds, 1))
     for key in a:
@@ -278,14 +181,14 @@ def test_missing_extra_and_inconsistent_predictions_raise(store, preds):
 # --------------------------------------------------------------------------- metrics
 
 
-def _measurable(store, step: int) -> dict[int, bool]:
-    """Per object type: whether some agent of that type has GT at prediction step ``step``."""
-    _, valid = gt_future_world(store)
+def _measurable(store, valid: np.ndarray, step: int) -> dict[int, bool]:
+    """Per object type: whether some agent of that type has GT at prediction step ``step``
+    (``valid``: the store's ground-truth validity ``(N, 80)``, from ``gt_future_world``)."""
     types = store.sample_fields["agent_type"]
     return {int(t): bool(valid[types == t, 4 + 5 * step].any()) for t in REPORTED_OBJECT_TYPES}
 
 
-def _check_perfect(store, results: dict[str, float]) -> None:
+def _check_perfect(store, results: dict[str, float], valid: np.ndarray) -> None:
     types = set(store.sample_fields["agent_type"].tolist())
     for t in REPORTED_OBJECT_TYPES:
         for s in STEPS:
@@ -294,21 +197,23 @@ def _check_perfect(store, results: dict[str, float]) -> None:
                 assert results[key + "minADE"] == -1.0
                 continue
             assert results[key + "minADE"] == pytest.approx(0.0, abs=1e-4), key
-            if _measurable(store, s)[int(t)]:
+            if _measurable(store, valid, s)[int(t)]:
                 assert results[key + "minFDE"] == pytest.approx(0.0, abs=1e-4), key
                 assert results[key + "MissRate"] == 0.0, key
                 assert results[key + "mAP"] == pytest.approx(1.0), key
                 assert results[key + "softmAP"] == pytest.approx(1.0), key
 
 
-def test_ground_truth_predictions_score_perfectly(store, preds):
+def test_ground_truth_predictions_score_perfectly(gt_future_world, shuffled, store, preds):
     results = evaluate(store, shuffled(preds))
-    _check_perfect(store, results)
+    _check_perfect(store, results, gt_future_world(store)[1])
     assert results["AVG/minADE"] == pytest.approx(0.0, abs=1e-4)
     assert {f"TYPE_{n}_5/minADE" for n in ("VEHICLE", "PEDESTRIAN", "CYCLIST")} <= set(results)
 
 
-def test_known_offset_gives_the_hand_computed_min_ade(store):
+def test_known_offset_gives_the_hand_computed_min_ade(
+    gt_future_world, predictions_from_store, store
+):
     # Mode 0 drifts 0.1 m per 0.1 s along x: 0.5, 1.0, ..., 8.0 m at the 2 Hz steps; the
     # other modes are 20 m further. minADE(type, s) = mean over the objects with a valid
     # step <= s of the mean of those offsets over their valid 2 Hz steps.
@@ -339,7 +244,7 @@ def test_known_offset_gives_the_hand_computed_min_ade(store):
             )
 
 
-def test_batched_evaluation_equals_one_op_call(store):
+def test_batched_evaluation_equals_one_op_call(predictions_from_store, store):
     rng = np.random.default_rng(3)
     offsets = rng.normal(0.0, 2.0, (6, 80, 2)).cumsum(1) * 0.2
     preds = predictions_from_store(store, offsets=offsets, confidences=rng.random(6))
@@ -355,15 +260,17 @@ def test_batched_evaluation_equals_one_op_call(store):
 
 
 @pytest.mark.real
-def test_real_record_ground_truth_gives_zero_min_ade(real_record, tmp_path_factory):
-    store = real_store(tmp_path_factory, real_record)
+def test_real_record_ground_truth_gives_zero_min_ade(
+    gt_future_world, shuffled, predictions_from_store, real_cli_store
+):
+    store = real_cli_store
     assert len(store) == 8
     preds = predictions_from_store(store)
     inputs = evaluation_inputs(store, shuffled(preds))
     assert inputs["prediction_trajectory"].shape == (1, 8, 6, 1, 16, 2)
     assert inputs["prediction_ground_truth_indices_mask"].all()
     results = evaluate(store, shuffled(preds))
-    _check_perfect(store, results)
+    _check_perfect(store, results, gt_future_world(store)[1])
     for t in ("TYPE_VEHICLE", "TYPE_CYCLIST"):
         for s in STEPS:
             assert results[f"{t}_{s}/minADE"] == pytest.approx(0.0, abs=1e-4)
@@ -383,7 +290,7 @@ def test_save_report_and_table(store, preds, tmp_path):
     assert "TYPE_VEHICLE_15" in table and "AVG" in table and "minADE" in table
 
 
-def test_cli_evaluate_prints_table_and_writes_json(store, preds, tmp_path):
+def test_cli_evaluate_prints_table_and_writes_json(shuffled, store, preds, tmp_path):
     np.savez(tmp_path / "p.npz", **shuffled(preds))
     runner = CliRunner()
     out = tmp_path / "report.json"

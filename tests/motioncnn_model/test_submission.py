@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory, text_format
-from test_evaluate import example_store, predictions_from_store, shuffled
 
 from motioncnn_model import submission as sub
 from motioncnn_model.evaluate import subsample_2hz
@@ -163,12 +162,12 @@ def _len_field(number: int, payload: bytes) -> bytes:
 
 
 @pytest.fixture(scope="module")
-def store(tmp_path_factory):
-    return example_store(tmp_path_factory)
+def store(example_store):
+    return example_store
 
 
 @pytest.fixture(scope="module")
-def preds(store):
+def preds(predictions_from_store, store):
     rng = np.random.default_rng(11)
     p = predictions_from_store(store, offsets=rng.normal(0, 3, (6, 80, 2)))
     p["confidences"] = rng.random(p["confidences"].shape).astype(np.float32)
@@ -248,7 +247,7 @@ def _check_contents(msg, preds) -> None:
     )
 
 
-def test_build_write_read_round_trip(store, preds, tmp_path):
+def test_build_write_read_round_trip(shuffled, store, preds, tmp_path):
     msg = sub.build_submission(shuffled(preds), num_model_parameters=22_855_952, **META)
     assert msg.unique_method_name == META["method_name"] and list(msg.authors) == META["authors"]
     assert msg.submission_type == sub.MotionChallengeSubmission.MOTION_PREDICTION
@@ -312,7 +311,7 @@ def test_a_generic_decoder_reads_the_binary(store, preds, tmp_path):
     np.testing.assert_array_equal(ys, preds["trajectories_world"][row, best, 4::5, 1])
 
 
-def test_more_than_six_modes_keeps_the_six_most_confident(store):
+def test_more_than_six_modes_keeps_the_six_most_confident(predictions_from_store, store):
     offsets = np.zeros((8, 2))
     offsets[:, 1] = np.arange(8)
     conf = np.array([0.05, 0.3, 0.01, 0.2, 0.02, 0.15, 0.12, 0.15])
@@ -406,7 +405,9 @@ def test_cli_submit_writes_the_tarball(store, preds, tmp_path):
         assert option in help_text
 
 
-def test_cli_submit_warns_when_the_samples_are_not_the_tracks_to_predict(tmp_path):
+def test_cli_submit_warns_when_the_samples_are_not_the_tracks_to_predict(
+    predictions_from_store, tmp_path
+):
     from rasterkit_cli.rasterkit import main as rasterkit
 
     everyone = tmp_path / "all.zarr"

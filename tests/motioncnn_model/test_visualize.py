@@ -6,7 +6,6 @@ import cv2
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from test_evaluate import example_store, rotation
 
 from motioncnn_model.visualize import (
     GT_COLOUR,
@@ -26,8 +25,8 @@ SCALE = 3
 
 
 @pytest.fixture(scope="module")
-def store(tmp_path_factory):
-    return example_store(tmp_path_factory)
+def store(example_store):
+    return example_store
 
 
 def fan_local(k: int = 6) -> np.ndarray:
@@ -37,7 +36,7 @@ def fan_local(k: int = 6) -> np.ndarray:
     return t[None, :, None] * ends[:, None, :]
 
 
-def fan_predictions(store) -> dict[str, np.ndarray]:
+def fan_predictions(rotation, store) -> dict[str, np.ndarray]:
     """Predictions whose every sample has the fan of modes in its own agent frame."""
     f = store.sample_fields
     local = np.broadcast_to(fan_local(), (len(store), 6, 80, 2))
@@ -59,7 +58,7 @@ def figure_pixel(store, local_xy: np.ndarray) -> tuple[int, int]:
     return round(y) + RASTER_ORIGIN[1], round(x) + RASTER_ORIGIN[0]
 
 
-def test_world_to_agent_inverts_the_store_frame(store):
+def test_world_to_agent_inverts_the_store_frame(rotation, store):
     i = 5
     sample = store[i]
     local = np.array([[3.0, -2.0], [10.0, 4.0]])
@@ -73,8 +72,8 @@ def test_world_to_agent_inverts_the_store_frame(store):
     np.testing.assert_allclose(back[ok], sample["future_xy"][ok], atol=1e-3)
 
 
-def test_figure_shows_each_mode_in_its_colour_at_its_pixels(store):
-    preds = fan_predictions(store)
+def test_figure_shows_each_mode_in_its_colour_at_its_pixels(rotation, store):
+    preds = fan_predictions(rotation, store)
     index = 3
     fig = sample_prediction_figure(store, preds, index, scale=SCALE)
     assert fig.dtype == np.uint8 and fig.ndim == 3
@@ -113,8 +112,8 @@ def test_figure_shows_each_mode_in_its_colour_at_its_pixels(store):
     assert (no_gt == GT_COLOUR).all(-1).sum() < (fig == GT_COLOUR).all(-1).sum()
 
 
-def test_the_most_confident_mode_is_drawn_on_top(store):
-    preds = fan_predictions(store)
+def test_the_most_confident_mode_is_drawn_on_top(rotation, store):
+    preds = fan_predictions(rotation, store)
     preds["trajectories_world"] = preds["trajectories_world"].copy()
     preds["trajectories_world"][:, :] = preds["trajectories_world"][:, 1:2]  # all modes equal
     fig = sample_prediction_figure(store, preds, 0, scale=SCALE)
@@ -122,8 +121,8 @@ def test_the_most_confident_mode_is_drawn_on_top(store):
     assert (fig[r, c] == mode_colour(1)).all()  # mode 1 has the highest confidence, 0.3
 
 
-def test_grid_and_png(store, tmp_path):
-    preds = fan_predictions(store)
+def test_grid_and_png(rotation, store, tmp_path):
+    preds = fan_predictions(rotation, store)
     one = sample_prediction_figure(store, preds, 0, scale=2)
     grid = prediction_grid(store, preds, [0, 7, 20], columns=2, scale=2)
     assert grid.shape == (2 * one.shape[0], 2 * one.shape[1], 3)
@@ -136,14 +135,14 @@ def test_grid_and_png(store, tmp_path):
         sample_prediction_figure(store, missing, 0)
 
 
-def test_cli_visualize_writes_a_png(store, tmp_path):
-    np.savez(tmp_path / "p.npz", **fan_predictions(store))
+def test_cli_visualize_writes_a_png(rotation, store, tmp_path):
+    np.savez(tmp_path / "p.npz", **fan_predictions(rotation, store))
     out = tmp_path / "grid.png"
     args = ["--store", store.url, "--predictions", str(tmp_path / "p.npz"), "-o", str(out)]
     result = CliRunner().invoke(visualize_command, [*args, "--index", "2", "--index", "9"])
     assert result.exit_code == 0, result.output
     img = cv2.imread(str(out))
-    one = sample_prediction_figure(store, fan_predictions(store), 2)
+    one = sample_prediction_figure(store, fan_predictions(rotation, store), 2)
     assert img.shape == (one.shape[0], 2 * one.shape[1], 3)
     result = CliRunner().invoke(visualize_command, [*args, "--index", "999"])
     assert result.exit_code != 0 and "out of range" in result.output

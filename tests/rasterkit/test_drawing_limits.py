@@ -18,9 +18,8 @@ import cv2
 import numpy as np
 import pytest
 import shapely
-from test_layers import G, _render, agents, roadgraph, scene
 
-from rasterkit.frame import AgentFrame
+from rasterkit.frame import AgentFrame, Geometry
 from rasterkit.layers import OtherAgentsLayer, ReferenceRoadmapLayer, RoadmapLayer
 from rasterkit.layers.clip import clip_boxes, clip_polylines, clip_segments, image_rect, inside
 from rasterkit.layers.draw import draw_polylines
@@ -29,6 +28,7 @@ from rasterkit.scene import CURRENT
 # Overflow and invalid-cast warnings are failures here too.
 pytestmark = pytest.mark.filterwarnings("error")
 
+G = Geometry()  # the default geometry, which ``hand.render`` draws in
 W = H = 224
 HALF = Fraction(1, 2)
 
@@ -62,41 +62,41 @@ def _true_line(p, q) -> np.ndarray:
     return mask
 
 
-def _line_scene(rng: np.random.Generator, distance: float):
+def _line_scene(hand, rng: np.random.Generator, distance: float):
     """A target somewhere with some heading, and one lane from a point inside its raster
     to a point ``distance`` metres away; also the two world points (float32, as stored)."""
     target = rng.uniform(-2000, 2000, 2)
-    sc = scene(agents([tuple(target)], heading=[float(rng.uniform(-np.pi, np.pi))]))
+    sc = hand.scene(hand.agents([tuple(target)], heading=[float(rng.uniform(-np.pi, np.pi))]))
     frame = AgentFrame.for_agent(sc, 0, G)
     pixel = rng.uniform(8, W - 8, 2)
     near = frame.to_world((pixel - np.asarray(G.target_pixel)) / G.pixels_per_metre)
     angle = rng.uniform(-np.pi, np.pi)
     far = near + distance * np.array([math.cos(angle), math.sin(angle)])
-    rg = roadgraph([(7, 1, [tuple(near), tuple(far)])])
-    sc = scene(sc.agents, rg)
+    rg = hand.roadgraph([(7, 1, [tuple(near), tuple(far)])])
+    sc = hand.scene(sc.agents, rg)
     return sc, frame, rg.xy[0], rg.xy[1]
 
 
 # ------------------------------------------------------------------ map lines
 @pytest.mark.parametrize("distance", [1e7, 1e30, 3e38])
-def test_far_lines_draw_the_true_line_in_the_default_preset(distance):
+def test_far_lines_draw_the_true_line_in_the_default_preset(hand, distance):
     rng = np.random.default_rng(int(math.log10(distance)))
     for k in range(12):
-        sc, frame, near, far = _line_scene(rng, distance)
-        got = _render(RoadmapLayer(), sc)[0] > 0  # map_lanes
+        sc, frame, near, far = _line_scene(hand, rng, distance)
+        got = hand.render(RoadmapLayer(), sc)[0] > 0  # map_lanes
         want = _true_line(_exact_pixel(frame, near), _exact_pixel(frame, far))
         assert want.sum() >= 8
         np.testing.assert_array_equal(got, want, err_msg=f"line {k}")
 
 
 @pytest.mark.parametrize("distance", [1e7, 1e30, 3e38])
-def test_far_lines_draw_the_true_line_in_the_reference_preset(distance):
+def test_far_lines_draw_the_true_line_in_the_reference_preset(hand, distance):
     """OpenCV's drawing of the same line ended 2**29 fixed-point units (1/512 px) from
     its near end, in int32 and beyond the raster: the far end changes nothing."""
     rng = np.random.default_rng(10 + int(math.log10(distance)))
     for k in range(12):
-        sc, frame, near, far = _line_scene(rng, distance)
-        got = _render(ReferenceRoadmapLayer(), sc)[0] != 255
+        sc, frame, near, far = _line_scene(hand, rng, distance)
+        got = hand.render(ReferenceRoadmapLayer(), sc)[0] != 255
         p, q = (np.array(_exact_pixel(frame, xy), dtype=object) * 512 for xy in (near, far))
         stop = p + (q - p) * (Fraction(2**29) / max(abs(q[0] - p[0]), abs(q[1] - p[1])))
         line = np.array([[int(v) for v in p], [int(v) for v in stop]], np.int32)  # truncated
@@ -107,14 +107,14 @@ def test_far_lines_draw_the_true_line_in_the_reference_preset(distance):
 
 
 @pytest.mark.parametrize("layer", [RoadmapLayer(), ReferenceRoadmapLayer()])
-def test_far_axis_lines_hand_computed(layer):
+def test_far_axis_lines_hand_computed(hand, layer):
     """Target at the origin facing +x: a lane at y = 20.7 m from x = 10.3 m to 1e30 m is
     row 112 + 20.7 * 1.3125 = 139.17 -> 139, columns from 56 + 10.3 * 1.3125 = 69.52 -> 70
     to the edge; one from -1e30 to 1e30 m fills the row; one down to y = -3e38 m at
     x = 30.1 m (column 95.5 + 0.01 -> 96) runs from row 112 - 7.5 * 1.3125 -> 102 up."""
-    sc = scene(
-        agents([(0.0, 0.0)]),
-        roadgraph(
+    sc = hand.scene(
+        hand.agents([(0.0, 0.0)]),
+        hand.roadgraph(
             [
                 (1, 1, [(10.3, 20.7), (1e30, 20.7)]),
                 (2, 1, [(-1e30, -30.5), (1e30, -30.5)]),
@@ -122,7 +122,7 @@ def test_far_axis_lines_hand_computed(layer):
             ]
         ),
     )
-    out = _render(layer, sc)[0]
+    out = hand.render(layer, sc)[0]
     drawn = out != layer.background[0]
     want = np.zeros((H, W), bool)
     want[139, 70:] = True
@@ -150,19 +150,19 @@ def test_clipping_changes_no_pixel_of_lines_that_fit():
             np.testing.assert_array_equal(got, want, err_msg=f"{closed} {k}")
 
 
-def test_reference_clipping_changes_no_pixel_of_lines_that_fit():
+def test_reference_clipping_changes_no_pixel_of_lines_that_fit(hand):
     """Map points 1.6e6-3.2e6 m away fit OpenCV's int32 but lie beyond the reference
     layer's safe square (2**30 units): the layer clips their segments there and draws
     exactly what OpenCV draws unclipped."""
     rng = np.random.default_rng(4)
     tested = 0
     while tested < 150:
-        sc, frame, near, far = _line_scene(rng, float(rng.uniform(1.6e6, 3.1e6)))
+        sc, frame, near, far = _line_scene(hand, rng, float(rng.uniform(1.6e6, 3.1e6)))
         fixed = frame.to_fixed_float(np.stack([near, far]).astype(np.float64))
         if not 2**30 < np.abs(fixed).max() < 2**31 - 1:
             continue
         tested += 1
-        got = _render(ReferenceRoadmapLayer(), sc)[0] != 255
+        got = hand.render(ReferenceRoadmapLayer(), sc)[0] != 255
         want = np.zeros((H, W), np.uint8)
         cv2.polylines(want, [fixed.astype(np.int32)], False, 1, 1, cv2.LINE_8, 9)
         np.testing.assert_array_equal(got, want > 0, err_msg=f"line {tested}")
@@ -181,13 +181,13 @@ def test_clip_segments_keeps_inside_ends_and_moves_far_ones_from_the_near_end():
     assert np.isfinite(p2[4]).all() and np.isfinite(q2[4]).all()
 
 
-def test_far_stop_signs_and_single_points_draw_nothing_and_warn_nothing():
-    rg = roadgraph([(1, 17, [(1e30, 3.0)]), (2, 17, [(5.0, 3e38)]), (3, 1, [(-3e38, 0.0)])])
-    sc = scene(agents([(0.0, 0.0)]), rg)
-    assert not _render(RoadmapLayer(), sc).any()
-    assert (_render(ReferenceRoadmapLayer(), sc) == 255).all()
-    near = roadgraph([(1, 17, [(5.0, 3.0)])])  # a stop sign in the raster still shows
-    assert _render(RoadmapLayer(), scene(agents([(0.0, 0.0)]), near))[2].any()
+def test_far_stop_signs_and_single_points_draw_nothing_and_warn_nothing(hand):
+    rg = hand.roadgraph([(1, 17, [(1e30, 3.0)]), (2, 17, [(5.0, 3e38)]), (3, 1, [(-3e38, 0.0)])])
+    sc = hand.scene(hand.agents([(0.0, 0.0)]), rg)
+    assert not hand.render(RoadmapLayer(), sc).any()
+    assert (hand.render(ReferenceRoadmapLayer(), sc) == 255).all()
+    near = hand.roadgraph([(1, 17, [(5.0, 3.0)])])  # a stop sign in the raster still shows
+    assert hand.render(RoadmapLayer(), hand.scene(hand.agents([(0.0, 0.0)]), near))[2].any()
 
 
 # ------------------------------------------------------------------ boxes
@@ -254,13 +254,15 @@ BIG_BOXES = [
 ]
 
 
-def _big_box_scene(rng: np.random.Generator, length: float, width: float, moving: bool):
+def _big_box_scene(hand, rng: np.random.Generator, length: float, width: float, moving: bool):
     """The target, and one other agent whose box (``length`` x ``width``) has an edge
     (or its axis, for a thin box) through the raster at every step; the box moves from
     step to step if ``moving``."""
     target = rng.uniform(-500, 500, 2)
     heading = [float(rng.uniform(-np.pi, np.pi)), float(rng.uniform(-np.pi, np.pi))]
-    sc = scene(agents([tuple(target), (0.0, 0.0)], heading=heading, size=[(4, 2), (length, width)]))
+    sc = hand.scene(
+        hand.agents([tuple(target), (0.0, 0.0)], heading=heading, size=[(4, 2), (length, width)])
+    )
     frame = AgentFrame.for_agent(sc, 0, G)
     along = np.array([math.cos(heading[1]), math.sin(heading[1])])
     across = np.array([-along[1], along[0]])
@@ -283,11 +285,11 @@ def _seed(size: tuple[float, float], moving: bool) -> int:
 
 @pytest.mark.parametrize("moving", [False, True])
 @pytest.mark.parametrize("size", BIG_BOXES, ids=lambda s: f"{s[0]:g}x{s[1]:g}")
-def test_huge_boxes_cover_what_their_geometry_covers(size, moving):
+def test_huge_boxes_cover_what_their_geometry_covers(hand, size, moving):
     """The ``coverage`` fill, every channel: exactly the squares the true box meets."""
     rng = np.random.default_rng(_seed(size, moving))
-    sc, frame = _big_box_scene(rng, *size, moving)
-    got = _render(OtherAgentsLayer(), sc) > 0
+    sc, frame = _big_box_scene(hand, rng, *size, moving)
+    got = hand.render(OtherAgentsLayer(), sc) > 0
     a = sc.agents
     for t in range(11):
         step = CURRENT - 10 + t
@@ -299,14 +301,14 @@ def test_huge_boxes_cover_what_their_geometry_covers(size, moving):
 
 @pytest.mark.parametrize("moving", [False, True])
 @pytest.mark.parametrize("size", BIG_BOXES, ids=lambda s: f"{s[0]:g}x{s[1]:g}")
-def test_huge_boxes_fill_their_geometry_with_opencv(size, moving):
+def test_huge_boxes_fill_their_geometry_with_opencv(hand, size, moving):
     """The ``opencv`` fill (reference preset), every channel: every pixel whose centre is
     a pixel inside the true box is set, none whose centre is 2 px outside (OpenCV draws
     a polygon's edges as 8-connected lines between corners rounded to whole pixels, up
     to about 1.5 px off the true edge); thin boxes draw their line with no gap."""
     rng = np.random.default_rng(_seed(size, moving))
-    sc, frame = _big_box_scene(rng, *size, moving)
-    got = _render(OtherAgentsLayer(fill="opencv", box_size="current"), sc) > 0
+    sc, frame = _big_box_scene(hand, rng, *size, moving)
+    got = hand.render(OtherAgentsLayer(fill="opencv", box_size="current"), sc) > 0
     cols, rows = np.meshgrid(np.arange(W), np.arange(H))
     a = sc.agents
     for t in range(11):
@@ -324,15 +326,15 @@ def test_huge_boxes_fill_their_geometry_with_opencv(size, moving):
             assert per_step[math.ceil(lo) : math.floor(hi) + 1].all(), f"channel {t}: a gap"
 
 
-def test_axis_aligned_huge_box_with_opencv_hand_computed():
+def test_axis_aligned_huge_box_with_opencv_hand_computed(hand):
     """Target at the origin facing +x, a 1e6 m square whose corner region is in the
     raster: left edge x = 500030.3125 - 5e5 m -> column 56 + 30.3125 * 1.3125 =
     95.785 (1/512 px: 49042/512), top edge y = -500020.6875 + 5e5 -> row 84.86;
     OpenCV fills it as it fills the same rectangle ended 2000 px away."""
-    sc = scene(
-        agents([(0.0, 0.0), (500030.3125, -500020.6875)], size=[(4, 2), (1e6, 1e6)]),
+    sc = hand.scene(
+        hand.agents([(0.0, 0.0), (500030.3125, -500020.6875)], size=[(4, 2), (1e6, 1e6)]),
     )
-    got = _render(OtherAgentsLayer(fill="opencv", box_size="current"), sc)
+    got = hand.render(OtherAgentsLayer(fill="opencv", box_size="current"), sc)
     x0, y0 = int((56 + 30.3125 * 1.3125) * 512), int((112 - 20.6875 * 1.3125) * 512)
     rect = np.array([[x0, -2000 * 512], [2000 * 512, -2000 * 512], [2000 * 512, y0], [x0, y0]])
     want = np.zeros((H, W), np.uint8)
@@ -343,30 +345,30 @@ def test_axis_aligned_huge_box_with_opencv_hand_computed():
 
 
 @pytest.mark.parametrize("fill", ["coverage", "opencv"])
-def test_crossing_huge_boxes_fill_as_a_union(fill):
+def test_crossing_huge_boxes_fill_as_a_union(hand, fill):
     """Two 1e6 m x 4 m boxes crossing in the raster (and a third box on the crossing):
     no hole where they overlap (OpenCV fills overlapping polygons of one call even-odd)."""
     xy = [(0.0, 0.0), (20.0, 5.0), (20.0, 5.0), (20.0, 5.0)]
     size = [(4, 2), (1e6, 4.0), (1e6, 4.0), (3.0, 3.0)]
-    sc = scene(agents(xy, heading=[0.0, 0.3, 0.3 + np.pi / 2, 0.0], size=size))
-    got = _render(OtherAgentsLayer(fill=fill), sc)
+    sc = hand.scene(hand.agents(xy, heading=[0.0, 0.3, 0.3 + np.pi / 2, 0.0], size=size))
+    got = hand.render(OtherAgentsLayer(fill=fill), sc)
     col, row = round(56 + 20 * 1.3125), round(112 + 5 * 1.3125)
     for t in range(11):
         assert (got[t, row - 2 : row + 3, col - 2 : col + 3] == 255).all()
 
 
 @pytest.mark.parametrize("fill", ["coverage", "opencv"])
-def test_far_and_every_huge_box(fill):
+def test_far_and_every_huge_box(hand, fill):
     """Boxes 1e30 m away draw nothing; a scene where every box is 1e6 m fills every
     channel (and is cheap: see benchmarks/convert.py --huge-boxes)."""
-    far = scene(agents([(0.0, 0.0), (1e30, 5.0), (-3e38, -3e38)], size=[(4, 2)] * 3))
-    assert not _render(OtherAgentsLayer(fill=fill), far).any()
+    far = hand.scene(hand.agents([(0.0, 0.0), (1e30, 5.0), (-3e38, -3e38)], size=[(4, 2)] * 3))
+    assert not hand.render(OtherAgentsLayer(fill=fill), far).any()
     rng = np.random.default_rng(8)
     xy = [tuple(v) for v in rng.uniform(-60, 60, (40, 2))]
-    sc = scene(agents(xy, heading=list(rng.uniform(-3, 3, 40)), size=[(1e6, 1e6)] * 40))
+    sc = hand.scene(hand.agents(xy, heading=list(rng.uniform(-3, 3, 40)), size=[(1e6, 1e6)] * 40))
     sc.agents.xy[:] += rng.normal(0, 1, sc.agents.xy.shape).astype(np.float32)  # moving
     for target in (0, 7):
-        assert (_render(OtherAgentsLayer(fill=fill), sc, target) == 255).all()
+        assert (hand.render(OtherAgentsLayer(fill=fill), sc, target) == 255).all()
 
 
 def test_clip_boxes_keeps_every_point_near_the_raster():

@@ -21,49 +21,10 @@ from rasterkit.layers import (
 )
 from rasterkit.presets import LayerSpec, RasterSpec, get_preset
 from rasterkit.rasterize import Rasterizer
-from rasterkit.scene import CURRENT, N_STEPS, Agents, Roadgraph, Scene, TrafficLights
-
+from rasterkit.scene import CURRENT, N_STEPS, TrafficLights
 
 # ----------------------------------------------------- hand-built scenes (no WOMD parsing)
-def agents(
-    xy: list[tuple[float, float]],
-    heading: list[float] | None = None,
-    size: list[tuple[float, float]] | None = None,
-    ids: list[int] | None = None,
-    valid: np.ndarray | None = None,
-    types: list[int] | None = None,
-) -> Agents:
-    """Agents standing still at ``xy`` for all 91 steps (unless ``valid`` says otherwise)."""
-    n = len(xy)
-    heading = heading or [0.0] * n
-    size = size or [(4.0, 2.0)] * n
-    pos = np.repeat(np.asarray(xy, np.float32)[:, None, :], N_STEPS, axis=1)
-    return Agents(
-        xy=pos,
-        valid=np.ones((n, N_STEPS), bool) if valid is None else valid,
-        length=np.repeat(np.asarray([s[0] for s in size], np.float32)[:, None], N_STEPS, 1),
-        width=np.repeat(np.asarray([s[1] for s in size], np.float32)[:, None], N_STEPS, 1),
-        heading=np.repeat(np.asarray(heading, np.float32)[:, None], N_STEPS, 1),
-        velocity=np.zeros((n, N_STEPS, 2), np.float32),
-        id=np.asarray(ids if ids is not None else range(1, n + 1), np.int64),
-        type=np.asarray(types or [1] * n, np.int64),
-        tracks_to_predict=np.ones(n, bool),
-        objects_of_interest=np.zeros(n, bool),
-        is_sdc=np.zeros(n, bool),
-    )
-
-
-def roadgraph(polylines: list[tuple[int, int, list[tuple[float, float]]]]) -> Roadgraph:
-    """Polylines given as (id, type, points); sorted by id like the parser does."""
-    polylines = sorted(polylines, key=lambda p: p[0])
-    xy = np.concatenate([np.asarray(p[2], np.float32).reshape(-1, 2) for p in polylines])
-    lengths = [len(p[2]) for p in polylines]
-    return Roadgraph(
-        xy=xy,
-        offsets=np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64),
-        ids=np.asarray([p[0] for p in polylines], np.int64),
-        types=np.asarray([p[1] for p in polylines], np.int64),
-    )
+# (agents, roadgraph, scene and a layer drawn on one: the ``hand`` fixture, conftest.py)
 
 
 def lights(entries: list[tuple[int, int]]) -> TrafficLights:
@@ -77,26 +38,8 @@ def lights(entries: list[tuple[int, int]]) -> TrafficLights:
     )
 
 
-def scene(a: Agents, rg: Roadgraph | None = None, tl: TrafficLights | None = None) -> Scene:
-    """A scene from parts, with an empty roadgraph and no lights by default."""
-    return Scene(
-        scenario_id="test",
-        agents=a,
-        roadgraph=rg if rg is not None else Roadgraph.empty(),
-        traffic_lights=tl if tl is not None else TrafficLights.empty(),
-    )
-
-
 G = Geometry()
 PPM = 1.3125
-
-
-def _render(layer, sc, target=0):
-    frame = AgentFrame.for_agent(sc, target, G)
-    out = np.empty((layer.n_channels, 224, 224), np.uint8)
-    out[:] = np.asarray(layer.background, np.uint8)[:, None, None]
-    layer.render(layer.prepare(sc), frame, out)
-    return out
 
 
 def coverage_mask(corners_px, shape):
@@ -123,9 +66,9 @@ def _centroid(mask):
     return cols.mean(), rows.mean()
 
 
-def test_frame_places_target_and_axes():
+def test_frame_places_target_and_axes(hand):
     yaw = 0.7
-    sc = scene(agents([(100.0, 50.0)], heading=[yaw]))
+    sc = hand.scene(hand.agents([(100.0, 50.0)], heading=[yaw]))
     f = AgentFrame.for_agent(sc, 0, G)
     # The target's own position is the target pixel.
     np.testing.assert_allclose(f.to_pixels(np.array([100.0, 50.0])), [56.0, 112.0], atol=1e-9)
@@ -138,8 +81,8 @@ def test_frame_places_target_and_axes():
     np.testing.assert_allclose(f.to_world(f.to_local(pts)), pts, atol=1e-9)
 
 
-def test_fixed_point_truncates_like_the_reference():
-    sc = scene(agents([(3.0, -2.0)], heading=[0.3]))
+def test_fixed_point_truncates_like_the_reference(hand):
+    sc = hand.scene(hand.agents([(3.0, -2.0)], heading=[0.3]))
     f = AgentFrame.for_agent(sc, 0, G)
     pts = np.random.default_rng(1).uniform(-90, 90, (200, 2))
     expected = (f.to_pixels(pts) * 512).astype(np.int32)  # truncation towards zero
@@ -148,18 +91,18 @@ def test_fixed_point_truncates_like_the_reference():
     assert (got == expected).mean() > 0.95
 
 
-def test_velocity_rotation_falls_back_to_heading_when_slow():
-    a = agents([(0.0, 0.0)], heading=[0.5])
+def test_velocity_rotation_falls_back_to_heading_when_slow(hand):
+    a = hand.agents([(0.0, 0.0)], heading=[0.5])
     a.velocity[0, CURRENT] = (0.0, 3.0)
     g = Geometry(rotation="velocity")
-    assert AgentFrame.for_agent(scene(a), 0, g).yaw == pytest.approx(math.pi / 2)
+    assert AgentFrame.for_agent(hand.scene(a), 0, g).yaw == pytest.approx(math.pi / 2)
     a.velocity[0, CURRENT] = (0.01, 0.0)
-    assert AgentFrame.for_agent(scene(a), 0, g).yaw == pytest.approx(0.5)
+    assert AgentFrame.for_agent(hand.scene(a), 0, g).yaw == pytest.approx(0.5)
 
 
-def test_target_box_is_where_and_as_big_as_it_should_be():
-    sc = scene(agents([(10.0, 20.0)], heading=[1.1], size=[(8.0, 4.0)]))
-    out = _render(TargetHistoryLayer(), sc)
+def test_target_box_is_where_and_as_big_as_it_should_be(hand):
+    sc = hand.scene(hand.agents([(10.0, 20.0)], heading=[1.1], size=[(8.0, 4.0)]))
+    out = hand.render(TargetHistoryLayer(), sc)
     assert out.shape == (11, 224, 224)
     for t in range(11):
         mask = out[t] > 0
@@ -171,10 +114,10 @@ def test_target_box_is_where_and_as_big_as_it_should_be():
         assert set(np.unique(out[t])) == {0, 255}
 
 
-def test_other_agents_positions_and_history_order():
-    a = agents([(0.0, 0.0), (20.0, 0.0), (0.0, -15.0)], heading=[0.0, 0.0, 0.0])
+def test_other_agents_positions_and_history_order(hand):
+    a = hand.agents([(0.0, 0.0), (20.0, 0.0), (0.0, -15.0)], heading=[0.0, 0.0, 0.0])
     a.valid[2, :CURRENT] = False  # third agent only seen at the current step
-    out = _render(OtherAgentsLayer(), scene(a))
+    out = hand.render(OtherAgentsLayer(), hand.scene(a))
     ahead, right = (56 + 20 * PPM, 112), (56, 112 - 15 * PPM)  # 20 m ahead, 15 m to the right
     for t in range(11):
         mask = out[t] > 0
@@ -186,21 +129,21 @@ def test_other_agents_positions_and_history_order():
         else:
             c = _centroid(upper)
             assert abs(c[0] - right[0]) < 1 and abs(c[1] - right[1]) < 1
-    assert not (_render(TargetHistoryLayer(), scene(a))[:, :, 100:] > 0).any()
+    assert not (hand.render(TargetHistoryLayer(), hand.scene(a))[:, :, 100:] > 0).any()
 
 
 @pytest.mark.parametrize("fill", ["coverage", "opencv"])
-def test_overlapping_boxes_fill_as_a_union_without_holes(fill):
+def test_overlapping_boxes_fill_as_a_union_without_holes(hand, fill):
     # Two boxes crossing each other: a single even-odd fill would leave the overlap empty.
-    a = agents(
+    a = hand.agents(
         [(0.0, 0.0), (30.0, 0.0), (30.0, 0.0)],
         heading=[0.0, 0.3, 1.2],
         size=[(4, 2), (10, 3), (10, 3)],
     )
-    out = _render(OtherAgentsLayer(fill=fill), scene(a))
+    out = hand.render(OtherAgentsLayer(fill=fill), hand.scene(a))
     centre = (round(56 + 30 * PPM), 112)
     assert out[10, centre[1], centre[0]] == 255
-    f = AgentFrame.for_agent(scene(a), 0, G)
+    f = AgentFrame.for_agent(hand.scene(a), 0, G)
     expected = np.zeros((224, 224), np.uint8)
     for k in (1, 2):
         c, s = math.cos(a.heading[k, 0]), math.sin(a.heading[k, 0])
@@ -218,14 +161,14 @@ def test_overlapping_boxes_fill_as_a_union_without_holes(fill):
     np.testing.assert_array_equal(out[10], expected)
 
 
-def test_reference_quirks_and_default_fixes_for_agents():
-    a = agents(
+def test_reference_quirks_and_default_fixes_for_agents(hand):
+    a = hand.agents(
         [(0.0, 0.0), (20.0, 0.0), (-20.0, 0.0)], ids=[5, 0, 7], size=[(4, 2), (4, 2), (6, 3)]
     )
     a.valid[2, CURRENT:] = False  # seen in the past only: size -1 at the current step
     a.length[2, CURRENT:] = -1
     a.width[2, CURRENT:] = -1
-    sc = scene(a)
+    sc = hand.scene(a)
     spec_ref, spec_def = get_preset("motioncnn-reference"), get_preset("motioncnn")
     ref = Rasterizer(spec_ref).render(sc, Rasterizer(spec_ref).frames(sc, [0]))[0]
     new = Rasterizer(spec_def).render(sc, Rasterizer(spec_def).frames(sc, [0]))[0]
@@ -239,21 +182,21 @@ def test_reference_quirks_and_default_fixes_for_agents():
     assert 6 * 3 * PPM**2 <= new_area <= (6 * PPM + 2) * (3 * PPM + 2)  # its own 6 m x 3 m
 
 
-def _map_scene(**kw):
+def _map_scene(hand, **kw):
     lane = (10, 2, [(-30.0, 5.0), (0.0, 5.0), (40.0, 5.0)])
     line = (11, 7, [(-30.0, -5.0), (40.0, -5.0)])
     stop = (12, 17, [(20.0, 20.0)])
     crosswalk = (13, 18, [(-10.0, -30.0), (10.0, -30.0), (10.0, -20.0), (-10.0, -20.0)])
-    rg = roadgraph([lane, line, stop, crosswalk])
-    return scene(agents([(0.0, 0.0)]), rg, lights(kw.get("lights", [])))
+    rg = hand.roadgraph([lane, line, stop, crosswalk])
+    return hand.scene(hand.agents([(0.0, 0.0)]), rg, lights(kw.get("lights", [])))
 
 
 def _row(metres_left):
     return round(112 + metres_left * PPM)
 
 
-def test_reference_map_colours():
-    out = _render(ReferenceRoadmapLayer(), _map_scene())
+def test_reference_map_colours(hand):
+    out = hand.render(ReferenceRoadmapLayer(), _map_scene(hand))
     lane_value = int(np.uint8(1 + 2 * 254 / 20))  # linspace(1, 255, 21)[2] as uint8
     line_value = int(np.uint8(1 + 7 * 254 / 20))
     lane = out[:, _row(5)]
@@ -271,19 +214,19 @@ def test_reference_map_colours():
     assert closing_edge == 255
 
 
-def test_reference_traffic_light_priority():
-    out = _render(ReferenceRoadmapLayer(), _map_scene(lights=[(10, 6), (10, 4)]))
+def test_reference_traffic_light_priority(hand):
+    out = hand.render(ReferenceRoadmapLayer(), _map_scene(hand, lights=[(10, 6), (10, 4)]))
     lane = out[:, _row(5)]
     drawn = (lane != 255).any(axis=0)
     assert (lane[:, drawn].T == (255, 0, 0)).all()  # red wins over green
-    out = _render(ReferenceRoadmapLayer(), _map_scene(lights=[(10, 6), (10, 0)]))
+    out = hand.render(ReferenceRoadmapLayer(), _map_scene(hand, lights=[(10, 6), (10, 0)]))
     lane = out[:, _row(5)]
     drawn = (lane != 255).any(axis=0)
     assert (lane[:, drawn].T == (0, 255, 0)).all()  # unknown state changes nothing
 
 
-def test_semantic_map_separates_information():
-    out = _render(RoadmapLayer(), _map_scene(lights=[(10, 4)]))
+def test_semantic_map_separates_information(hand):
+    out = hand.render(RoadmapLayer(), _map_scene(hand, lights=[(10, 4)]))
     assert RoadmapLayer().background == (0, 0, 0)
     lanes, bounds, control = out
     assert lanes[_row(5)].any() and not lanes[_row(-5)].any()
@@ -291,17 +234,17 @@ def test_semantic_map_separates_information():
     # The red light shows in the control channel, distinct from the background.
     red = control[_row(5)]
     assert red.max() == 255 and red.any()
-    green = _render(RoadmapLayer(), _map_scene(lights=[(10, 6)]))[2, _row(5)]
+    green = hand.render(RoadmapLayer(), _map_scene(hand, lights=[(10, 6)]))[2, _row(5)]
     assert green.max() not in (0, 255)
     # Stop sign: a filled disk; crosswalk: a closed polygon.
     assert (control[_row(20) - 1 : _row(20) + 2, round(56 + 20 * PPM)] > 0).all()
     assert control[_row(-25), round(56 - 10 * PPM) - 1 : round(56 - 10 * PPM) + 2].any()
 
 
-def test_empty_roadgraph_leaves_background():
-    sc = scene(agents([(0.0, 0.0)]))
+def test_empty_roadgraph_leaves_background(hand):
+    sc = hand.scene(hand.agents([(0.0, 0.0)]))
     for layer, bg in ((RoadmapLayer(), 0), (ReferenceRoadmapLayer(), 255)):
-        out = _render(layer, sc)
+        out = hand.render(layer, sc)
         assert (out == bg).all()
 
 
@@ -397,7 +340,7 @@ def _naive_agent_masks(sc, target, box_size, min_id, fill, others, prepared_corn
     "box_size,min_id,fill",
     [("step", None, "coverage"), ("step", None, "opencv"), ("current", 1, "opencv")],
 )
-def test_fast_agent_layers_equal_naive_drawing(box_size, min_id, fill):
+def test_fast_agent_layers_equal_naive_drawing(hand, box_size, min_id, fill):
     from rasterkit.womd import make_features
     from rasterkit.womd.parse import scene_from_features
 
@@ -415,7 +358,7 @@ def test_fast_agent_layers_equal_naive_drawing(box_size, min_id, fill):
             (OtherAgentsLayer(**params), True),
             (TargetHistoryLayer(**params), False),
         ):
-            got = _render(layer, sc, int(target))
+            got = hand.render(layer, sc, int(target))
             corners = layer.prepare(sc).corners
             want = _naive_agent_masks(sc, int(target), box_size, min_id, fill, others, corners)
             np.testing.assert_array_equal(got, want, err_msg=f"{layer.name} target {target}")

@@ -31,64 +31,6 @@ from rasterkit.store import location as rk_location
 pytestmark = pytest.mark.filterwarnings("ignore::rasterkit.store.UnfinalizedStoreWarning")
 
 REPO = Path(__file__).resolve().parents[2]
-C, H, W = 25, 20, 16  # small rasters keep the tests fast; W != H catches axis mix-ups
-SHARD = 8  # small shards: several shards per part and a partial last shard
-SPEC = {
-    "preset": "test",
-    "geometry": {"image_size": [W, H], "pixels_per_metre": 1.3125, "target_pixel": [4.0, 10.0]},
-    "layers": [{"layer": "roadmap", "style": "semantic"}],
-    "channel_names": [f"ch{k}" for k in range(C)],
-}
-CHANNELS = SPEC["channel_names"]
-
-
-def make_part(n: int, s: int, seed: int) -> tuple[dict, dict]:
-    """Random but schema-exact samples and scenes (distinct per seed)."""
-    rng = np.random.default_rng(seed)
-    raster = (rng.random((n, C, H, W)) < 0.1).astype(np.uint8) * 255
-    raster[:, :3] = rng.integers(0, 256, (n, 3, H, W), dtype=np.uint8)
-    samples = {
-        "raster": raster,
-        "future_xy": rng.normal(size=(n, 80, 2)).astype(np.float32),
-        "future_valid": rng.random((n, 80)) < 0.8,
-        "history_xy": rng.normal(size=(n, 11, 2)).astype(np.float32),
-        "history_valid": rng.random((n, 11)) < 0.8,
-        "current_xy": rng.normal(size=(n, 2)).astype(np.float32) * 1000,
-        "yaw": rng.uniform(-np.pi, np.pi, n).astype(np.float32),
-        "velocity": rng.normal(size=(n, 2)).astype(np.float32),
-        "length": rng.uniform(1, 6, n).astype(np.float32),
-        "width": rng.uniform(0.5, 2.5, n).astype(np.float32),
-        "object_id": rng.integers(0, 2**40, n).astype(np.int64),
-        "agent_type": rng.integers(0, 5, n).astype(np.int8),
-        "scene_index": np.sort(rng.integers(0, max(s, 1), n)).astype(np.int32),
-        "record_index": rng.integers(0, 500, n).astype(np.int32),
-        "agent_slot": rng.integers(0, 128, n).astype(np.int16),
-    }
-    scenes = {
-        "scenario_id": np.array([f"{seed:03d}{rng.integers(2**48):013x}" for _ in range(s)]),
-        "gt_trajectory": rng.normal(size=(s, 128, 91, 7)).astype(np.float32),
-        "gt_valid": rng.random((s, 128, 91)) < 0.5,
-        "gt_object_id": rng.integers(-1, 10**6, (s, 128)).astype(np.int64),
-        "gt_object_type": rng.integers(0, 5, (s, 128)).astype(np.int8),
-    }
-    return samples, scenes
-
-
-def new_store(path, **kw) -> rks.StoreWriter:
-    kw.setdefault("shard_samples", SHARD)
-    return rks.create_store(
-        path, raster_spec=SPEC, channel_names=CHANNELS, options={"selection": "test"}, **kw
-    )
-
-
-def write_parts(writer: rks.StoreWriter, parts: dict[str, tuple[int, int, int]]) -> dict:
-    """Write and record parts {name: (n, s, seed)} in the given order; returns the data."""
-    data = {}
-    for name, (n, s, seed) in parts.items():
-        data[name] = make_part(n, s, seed)
-        rks.write_part(writer.url, name, *data[name], {"source": {"path": f"src-{name}"}})
-        writer.record_part(name, {"path": f"src-{name}", "records": s, "samples": n})
-    return data
 
 
 def expected_samples(data: dict) -> list[dict]:
@@ -128,12 +70,12 @@ def shard_files(store_path: Path, part: str) -> list[Path]:
 
 
 @pytest.fixture
-def three_parts(tmp_path):
+def three_parts(tiny, tmp_path):
     path = tmp_path / "out.zarr"
-    writer = new_store(path)
+    writer = tiny.new_store(path)
     # written out of order; one part empty, one with a partial last shard
-    data = write_parts(
-        writer, {"00002": (2 * SHARD + 3, 4, 2), "00000": (5, 2, 0), "00001": (0, 0, 1)}
+    data = tiny.write_parts(
+        writer, {"00002": (2 * tiny.SHARD + 3, 4, 2), "00000": (5, 2, 0), "00001": (0, 0, 1)}
     )
     writer.finalize()
     return path, data
@@ -142,14 +84,14 @@ def three_parts(tmp_path):
 # ----------------------------------------------------------------- round trip
 
 
-def test_round_trip_every_field_exact(three_parts):
+def test_round_trip_every_field_exact(tiny, three_parts):
     path, data = three_parts
     store = rks.open_store(path)
     want = expected_samples(data)
-    assert len(store) == len(want) == 2 * SHARD + 8
+    assert len(store) == len(want) == 2 * tiny.SHARD + 8
     for i, w in enumerate(want):
         got = store[i]
-        assert got["raster"].dtype == np.uint8 and got["raster"].shape == (C, H, W)
+        assert got["raster"].dtype == np.uint8 and got["raster"].shape == (tiny.C, tiny.H, tiny.W)
         assert isinstance(got["object_id"], int) and isinstance(got["agent_type"], int)
         assert isinstance(got["scenario_id"], str)
         assert got["index"] == i
@@ -169,9 +111,9 @@ def test_negative_and_out_of_range_indices(three_parts):
         store[-n - 1]
 
 
-def test_parts_ordered_by_name_not_by_write_order(tmp_path):
-    writer = new_store(tmp_path / "o.zarr")
-    data = write_parts(writer, {"00010": (3, 1, 10), "00002": (4, 1, 2), "00007": (2, 1, 7)})
+def test_parts_ordered_by_name_not_by_write_order(tiny, tmp_path):
+    writer = tiny.new_store(tmp_path / "o.zarr")
+    data = tiny.write_parts(writer, {"00010": (3, 1, 10), "00002": (4, 1, 2), "00007": (2, 1, 7)})
     store = rks.open_store(writer.url)
     assert store.parts == ["00002", "00007", "00010"]
     ids = [store[i]["object_id"] for i in range(len(store))]
@@ -196,18 +138,18 @@ def test_sample_fields_match_samples(three_parts):
     assert_sample_equal(store[3], want[3])
 
 
-def test_get_batch_equals_stacked_items(three_parts):
+def test_get_batch_equals_stacked_items(tiny, three_parts):
     path, _ = three_parts
     store = rks.open_store(path)
     idx = [len(store) - 1, 0, 7, 7, -2, 12, 3]
     batch = store.get_batch(idx)
     items = [store[i] for i in idx]
-    assert batch["raster"].shape == (len(idx), C, H, W)
+    assert batch["raster"].shape == (len(idx), tiny.C, tiny.H, tiny.W)
     assert set(batch) == set(items[0])
     for k in batch:
         assert np.array_equal(batch[k], np.stack([np.asarray(it[k]) for it in items])), k
     empty = store.get_batch([])
-    assert empty["raster"].shape == (0, C, H, W)
+    assert empty["raster"].shape == (0, tiny.C, tiny.H, tiny.W)
 
 
 def test_get_scene(three_parts):
@@ -234,39 +176,39 @@ def test_get_scene(three_parts):
     assert np.array_equal(sc["gt_trajectory"], scenes["gt_trajectory"][samples["scene_index"][4]])
 
 
-def test_attributes_round_trip(three_parts):
+def test_attributes_round_trip(tiny, three_parts):
     path, _data = three_parts
     store = rks.open_store(path)
     attrs = store.attrs
     assert attrs["format"] == rks.FORMAT_NAME
     assert attrs["format_version"] == rks.FORMAT_VERSION
     assert isinstance(attrs["rasterkit_version"], str) and attrs["rasterkit_version"]
-    assert attrs["raster"] == SPEC
-    assert store.raster_spec == SPEC
-    assert store.channel_names == CHANNELS
-    assert attrs["raster_shape"] == [C, H, W]
+    assert attrs["raster"] == tiny.SPEC
+    assert store.raster_spec == tiny.SPEC
+    assert store.channel_names == tiny.CHANNELS
+    assert attrs["raster_shape"] == [tiny.C, tiny.H, tiny.W]
     assert attrs["options"] == {"selection": "test"}
     assert attrs["created"] and attrs["finalized"]
     assert attrs["parts"] == [
         {"name": "00000", "samples": 5, "scenes": 2},
         {"name": "00001", "samples": 0, "scenes": 0},
-        {"name": "00002", "samples": 2 * SHARD + 3, "scenes": 4},
+        {"name": "00002", "samples": 2 * tiny.SHARD + 3, "scenes": 4},
     ]
     assert [s["part"] for s in attrs["sources"]] == ["00000", "00001", "00002"]
     assert attrs["sources"][2] == {
         "path": "src-00002",
         "records": 4,
-        "samples": 2 * SHARD + 3,
+        "samples": 2 * tiny.SHARD + 3,
         "part": "00002",
     }
-    assert attrs["totals"] == {"parts": 3, "samples": 2 * SHARD + 8, "scenes": 6}
+    assert attrs["totals"] == {"parts": 3, "samples": 2 * tiny.SHARD + 8, "scenes": 6}
     part = store.part_attrs("00002")
-    assert part["complete"] is True and part["n_samples"] == 2 * SHARD + 3
+    assert part["complete"] is True and part["n_samples"] == 2 * tiny.SHARD + 3
     assert part["attrs"] == {"source": {"path": "src-00002"}}
     # the store describes itself to plain zarr too
     root = zarr.open_group(str(path), mode="r")
     assert root.attrs["format"] == rks.FORMAT_NAME
-    assert root["parts/00002/raster"].shape == (2 * SHARD + 3, C, H, W)
+    assert root["parts/00002/raster"].shape == (2 * tiny.SHARD + 3, tiny.C, tiny.H, tiny.W)
     assert store.attrs is not store.attrs  # a copy each time
 
 
@@ -327,7 +269,7 @@ def test_zarr_lists_and_reads_a_finished_store_without_warnings(three_parts):
         _assert_part_equal(got, _part_contents(store, name))
 
 
-def test_parts_of_older_stores_with_a_marker_file_still_read(three_parts):
+def test_parts_of_older_stores_with_a_marker_file_still_read(tiny, three_parts):
     """Older rasterkit wrote a _COMPLETE file beside each part's zarr.json."""
     path, data = three_parts
     for name in ("00000", "00001", "00002"):
@@ -338,7 +280,7 @@ def test_parts_of_older_stores_with_a_marker_file_still_read(three_parts):
     assert store.parts == ["00000", "00001", "00002"]
     for i, w in enumerate(expected_samples(data)):
         assert_sample_equal(store[i], w)
-    assert new_store(path, resume=True).completed_parts() == set(store.parts)
+    assert tiny.new_store(path, resume=True).completed_parts() == set(store.parts)
 
 
 def test_tensorstore_reads_the_raster_array(three_parts):
@@ -358,15 +300,20 @@ def test_tensorstore_reads_the_raster_array(three_parts):
 
 
 @pytest.mark.parametrize("codec", list(rks.RASTER_CODECS))
-def test_fast_path_identical_to_zarr(tmp_path, codec):
-    writer = new_store(tmp_path / "f.zarr", raster_codec=codec)
-    n = 2 * SHARD + 5  # last shard partially filled
-    data = write_parts(writer, {"00000": (n, 3, 1), "00001": (SHARD, 1, 2)})
+def test_fast_path_identical_to_zarr(tiny, tmp_path, codec):
+    writer = tiny.new_store(tmp_path / "f.zarr", raster_codec=codec)
+    n = 2 * tiny.SHARD + 5  # last shard partially filled
+    data = tiny.write_parts(writer, {"00000": (n, 3, 1), "00001": (tiny.SHARD, 1, 2)})
     store = rks.open_store(writer.url)
     assert store.compressed_rasters() is not None  # every part read by the shard decoder
     for part, (samples, _) in data.items():
         arr = zarr.open_array(writer.url, path=f"parts/{part}/raster", mode="r")
-        assert arr.shards == (SHARD, C, H, W) and arr.chunks == (1, C, H, W)
+        assert arr.shards == (tiny.SHARD, tiny.C, tiny.H, tiny.W) and arr.chunks == (
+            1,
+            tiny.C,
+            tiny.H,
+            tiny.W,
+        )
         whole = arr[:]
         assert np.array_equal(whole, samples["raster"])
         offset = 0 if part == "00000" else n
@@ -380,29 +327,31 @@ def test_fast_path_identical_to_zarr(tmp_path, codec):
     assert np.array_equal(store.get_batch(idx)["raster"], slow.get_batch(idx)["raster"])
 
 
-def test_partial_last_shard_has_empty_index_entries(tmp_path):
-    writer = new_store(tmp_path / "e.zarr")
-    write_parts(writer, {"00000": (SHARD + 3, 1, 0)})
+def test_partial_last_shard_has_empty_index_entries(tiny, tmp_path):
+    writer = tiny.new_store(tmp_path / "e.zarr")
+    tiny.write_parts(writer, {"00000": (tiny.SHARD + 3, 1, 0)})
     last = shard_files(tmp_path / "e.zarr", "00000")[-1]
     blob = last.read_bytes()
-    index = np.frombuffer(blob[-(16 * SHARD + 4) : -4], "<u8").reshape(SHARD, 2)
+    index = np.frombuffer(blob[-(16 * tiny.SHARD + 4) : -4], "<u8").reshape(tiny.SHARD, 2)
     assert (index[3:] == 2**64 - 1).all() and (index[:3] != 2**64 - 1).all()
     store = rks.open_store(writer.url)
-    assert np.array_equal(store[SHARD + 2]["raster"], store.get_batch([SHARD + 2])["raster"][0])
+    assert np.array_equal(
+        store[tiny.SHARD + 2]["raster"], store.get_batch([tiny.SHARD + 2])["raster"][0]
+    )
 
 
-def test_fast_path_reads_empty_chunks_as_fill(tmp_path):
+def test_fast_path_reads_empty_chunks_as_fill(tiny, tmp_path):
     """A shard written by zarr with write_empty_chunks=False (all-zero samples omitted)."""
-    writer = new_store(tmp_path / "z.zarr")
-    samples, _ = write_parts(writer, {"00000": (SHARD + 2, 1, 0)})["00000"]
+    writer = tiny.new_store(tmp_path / "z.zarr")
+    samples, _ = tiny.write_parts(writer, {"00000": (tiny.SHARD + 2, 1, 0)})["00000"]
     raster = samples["raster"].copy()
-    raster[[1, SHARD + 1]] = 0
+    raster[[1, tiny.SHARD + 1]] = 0
     arr = zarr.open_group(writer.url, mode="r+")["parts/00000"].create_array(
         "raster",
         shape=raster.shape,
         dtype="uint8",
-        chunks=(1, C, H, W),
-        shards=(SHARD, C, H, W),
+        chunks=(1, tiny.C, tiny.H, tiny.W),
+        shards=(tiny.SHARD, tiny.C, tiny.H, tiny.W),
         compressors=ZstdCodec(level=1),
         fill_value=0,
         overwrite=True,
@@ -415,15 +364,15 @@ def test_fast_path_reads_empty_chunks_as_fill(tmp_path):
         assert np.array_equal(store.get_raster(i), raster[i])
 
 
-def test_unsupported_codecs_fall_back_to_zarr(tmp_path):
-    writer = new_store(tmp_path / "t.zarr")
-    samples, _ = write_parts(writer, {"00000": (SHARD + 1, 1, 0)})["00000"]
+def test_unsupported_codecs_fall_back_to_zarr(tiny, tmp_path):
+    writer = tiny.new_store(tmp_path / "t.zarr")
+    samples, _ = tiny.write_parts(writer, {"00000": (tiny.SHARD + 1, 1, 0)})["00000"]
     arr = zarr.open_group(writer.url, mode="r+")["parts/00000"].create_array(
         "raster",
         shape=samples["raster"].shape,
         dtype="uint8",
-        chunks=(1, C, H, W),
-        shards=(SHARD, C, H, W),
+        chunks=(1, tiny.C, tiny.H, tiny.W),
+        shards=(tiny.SHARD, tiny.C, tiny.H, tiny.W),
         filters=[TransposeCodec(order=(0, 1, 3, 2))],
         compressors=ZstdCodec(level=1),
         overwrite=True,
@@ -435,9 +384,9 @@ def test_unsupported_codecs_fall_back_to_zarr(tmp_path):
         assert np.array_equal(store[i]["raster"], samples["raster"][i])
 
 
-def test_corrupt_shard_index_is_detected(tmp_path):
-    writer = new_store(tmp_path / "c.zarr")
-    write_parts(writer, {"00000": (SHARD, 1, 0)})
+def test_corrupt_shard_index_is_detected(tiny, tmp_path):
+    writer = tiny.new_store(tmp_path / "c.zarr")
+    tiny.write_parts(writer, {"00000": (tiny.SHARD, 1, 0)})
     shard = shard_files(tmp_path / "c.zarr", "00000")[0]
     blob = bytearray(shard.read_bytes())
     blob[-10] ^= 0xFF
@@ -449,9 +398,9 @@ def test_corrupt_shard_index_is_detected(tmp_path):
 # ---------------------------------------------------- atomic visibility / crash
 
 
-def test_tmp_and_unmarked_parts_are_invisible(tmp_path):
-    writer = new_store(tmp_path / "a.zarr")
-    data = write_parts(writer, {"00000": (4, 1, 0), "00001": (3, 1, 1)})
+def test_tmp_and_unmarked_parts_are_invisible(tiny, tmp_path):
+    writer = tiny.new_store(tmp_path / "a.zarr")
+    data = tiny.write_parts(writer, {"00000": (4, 1, 0), "00001": (3, 1, 1)})
     # a part whose writer died before the marker (its group metadata says incomplete)
     meta_path = tmp_path / "a.zarr" / "parts" / "00001" / "zarr.json"
     meta = json.loads(meta_path.read_text())
@@ -459,7 +408,7 @@ def test_tmp_and_unmarked_parts_are_invisible(tmp_path):
     meta_path.write_text(json.dumps(meta))
     # a tmp part with real shards in it, never committed
     pw = rks.PartWriter(writer.url, "00002")
-    pw.append(*make_part(2 * SHARD, 1, 5))
+    pw.append(*tiny.make_part(2 * tiny.SHARD, 1, 5))
     assert any(n.startswith(rks.TMP_PREFIX) for n in os.listdir(tmp_path / "a.zarr" / "parts"))
     store = rks.open_store(writer.url)
     assert store.parts == ["00000"]
@@ -470,27 +419,25 @@ def test_tmp_and_unmarked_parts_are_invisible(tmp_path):
     assert not any(n.startswith(rks.TMP_PREFIX) for n in os.listdir(tmp_path / "a.zarr/parts"))
 
 
-def test_marker_only_protocol_without_rename(tmp_path, monkeypatch):
+def test_marker_only_protocol_without_rename(tiny, tmp_path, monkeypatch):
     """The object-store protocol (no rename): data in place, marker last."""
     monkeypatch.setattr(rk_location, "_RENAME_LOCAL", False)
-    writer = new_store(tmp_path / "m.zarr")
-    data = write_parts(writer, {"00000": (SHARD + 1, 2, 0)})
+    writer = tiny.new_store(tmp_path / "m.zarr")
+    data = tiny.write_parts(writer, {"00000": (tiny.SHARD + 1, 2, 0)})
     pw = rks.PartWriter(writer.url, "00001")
-    pw.append(*make_part(SHARD, 1, 1))  # one whole shard on disk, in place, no marker
+    pw.append(*tiny.make_part(tiny.SHARD, 1, 1))  # one whole shard on disk, in place, no marker
     assert (tmp_path / "m.zarr" / "parts" / "00001" / "raster").is_dir()
     store = rks.open_store(writer.url)
-    assert store.parts == ["00000"] and len(store) == SHARD + 1
+    assert store.parts == ["00000"] and len(store) == tiny.SHARD + 1
     assert np.array_equal(store[-1]["raster"], data["00000"][0]["raster"][-1])
 
 
 _KILL_CHILD = textwrap.dedent(
     """
-    import sys, time
-    import numpy as np
-    sys.path[:0] = [{repo!r}, {tests!r}]
+    import pickle, sys, time
+    sys.path[:0] = [{repo!r}]
     from rasterkit import store as rks
     from rasterkit.store import location
-    import test_store as t
     location._RENAME_LOCAL = {rename!r}
     original = rks.PartWriter._flush_shard
     calls = []
@@ -501,21 +448,22 @@ _KILL_CHILD = textwrap.dedent(
             print("FLUSHED", flush=True)
             time.sleep(120)
     rks.PartWriter._flush_shard = slow_write
-    samples, scenes = t.make_part(3 * t.SHARD + 2, 2, 9)
+    with open({part!r}, "rb") as f:  # tiny.make_part(3 * tiny.SHARD + 2, 2, 9)
+        samples, scenes = pickle.load(f)
     rks.write_part({url!r}, "00001", samples, scenes)
     """
 )
 
 
 @pytest.mark.parametrize("rename", [True, False], ids=["rename", "marker-only"])
-def test_kill_9_mid_part_leaves_nothing_visible(tmp_path, rename, monkeypatch):
+def test_kill_9_mid_part_leaves_nothing_visible(tiny, tmp_path, rename, monkeypatch):
     monkeypatch.setattr(rk_location, "_RENAME_LOCAL", rename)
     path = tmp_path / "k.zarr"
-    writer = new_store(path)
-    data = write_parts(writer, {"00000": (5, 2, 0)})
-    script = _KILL_CHILD.format(
-        repo=str(REPO), tests=str(Path(__file__).parent), rename=rename, url=str(path)
-    )
+    writer = tiny.new_store(path)
+    data = tiny.write_parts(writer, {"00000": (5, 2, 0)})
+    part = tmp_path / "part.pkl"  # the child's data: no test module to import there
+    part.write_bytes(pickle.dumps(tiny.make_part(3 * tiny.SHARD + 2, 2, 9)))
+    script = _KILL_CHILD.format(repo=str(REPO), rename=rename, url=str(path), part=str(part))
     child = subprocess.Popen(
         [sys.executable, "-c", script], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
     )
@@ -534,10 +482,10 @@ def test_kill_9_mid_part_leaves_nothing_visible(tmp_path, rename, monkeypatch):
     assert len(store) == 5
     assert np.array_equal(store.sample_fields["object_id"], data["00000"][0]["object_id"])
     # resume cleans the partial part and keeps the committed one
-    resumed = new_store(path, resume=True)
+    resumed = tiny.new_store(path, resume=True)
     assert resumed.completed_parts() == {"00000"}
     assert sorted(os.listdir(path / "parts")) == ["00000", "zarr.json"]
-    rks.write_part(resumed.url, "00001", *make_part(3, 1, 3))
+    rks.write_part(resumed.url, "00001", *tiny.make_part(3, 1, 3))
     resumed.record_part("00001", {"path": "again"})
     assert len(rks.open_store(path)) == 8
 
@@ -545,14 +493,14 @@ def test_kill_9_mid_part_leaves_nothing_visible(tmp_path, rename, monkeypatch):
 # --------------------------------------------------------- resume / overwrite
 
 
-def test_resume_reconciles_and_cleans(tmp_path):
+def test_resume_reconciles_and_cleans(tiny, tmp_path):
     path = tmp_path / "r.zarr"
-    writer = new_store(path)
-    write_parts(writer, {"00000": (4, 1, 0)})
+    writer = tiny.new_store(path)
+    tiny.write_parts(writer, {"00000": (4, 1, 0)})
     # committed by a worker, but the coordinator died before record_part
-    rks.write_part(writer.url, "00003", *make_part(3, 1, 3), {"source": "gs://b/shard-3"})
+    rks.write_part(writer.url, "00003", *tiny.make_part(3, 1, 3), {"source": "gs://b/shard-3"})
     with rks.PartWriter(writer.url, "00005", {"source": "gs://b/shard-5"}) as pw:
-        pw.append(*make_part(2, 1, 5))
+        pw.append(*tiny.make_part(2, 1, 5))
         info = {"path": "gs://b/shard-5", "records": 1, "samples": 2, "skipped": {"x": 1}}
         pw.commit({"source_info": info})
     stale = path / "parts" / f"{rks.TMP_PREFIX}00004-deadbeef"
@@ -560,7 +508,7 @@ def test_resume_reconciles_and_cleans(tmp_path):
     (stale / "zarr.json").write_text("{}")
     assert writer.completed_parts() == {"00000", "00003", "00005"}
 
-    resumed = new_store(path, resume=True)
+    resumed = tiny.new_store(path, resume=True)
     assert resumed.completed_parts() == {"00000", "00003", "00005"}
     assert not stale.exists()
     attrs = resumed.attrs
@@ -572,64 +520,66 @@ def test_resume_reconciles_and_cleans(tmp_path):
     assert rks.open_store(path).part_attrs("00005")["attrs"]["source_info"] == info
 
 
-def test_resume_of_missing_store_creates_it(tmp_path):
-    writer = new_store(tmp_path / "new.zarr", resume=True)
+def test_resume_of_missing_store_creates_it(tiny, tmp_path):
+    writer = tiny.new_store(tmp_path / "new.zarr", resume=True)
     assert writer.completed_parts() == set()
     assert len(rks.open_store(writer.url)) == 0
 
 
-def test_existing_store_is_refused_without_flags(tmp_path):
+def test_existing_store_is_refused_without_flags(tiny, tmp_path):
     path = tmp_path / "x.zarr"
-    writer = new_store(path)
-    write_parts(writer, {"00000": (2, 1, 0)})
+    writer = tiny.new_store(path)
+    tiny.write_parts(writer, {"00000": (2, 1, 0)})
     with pytest.raises(StoreError, match="already exists"):
-        new_store(path)
+        tiny.new_store(path)
     with pytest.raises(StoreError):
-        new_store(path, overwrite=True, resume=True)
+        tiny.new_store(path, overwrite=True, resume=True)
     assert len(rks.open_store(path)) == 2  # untouched
-    new_store(path, overwrite=True)
+    tiny.new_store(path, overwrite=True)
     assert len(rks.open_store(path)) == 0
     assert not (path / "parts" / "00000").exists()
 
 
-def test_overwrite_refuses_foreign_directories(tmp_path):
+def test_overwrite_refuses_foreign_directories(tiny, tmp_path):
     foreign = tmp_path / "home"
     foreign.mkdir()
     (foreign / "thesis.tex").write_text("precious")
     with pytest.raises(StoreError):
-        new_store(foreign)
+        tiny.new_store(foreign)
     with pytest.raises(StoreError):
-        new_store(foreign, overwrite=True)
+        tiny.new_store(foreign, overwrite=True)
     assert (foreign / "thesis.tex").read_text() == "precious"
     other = tmp_path / "other.zarr"
     zarr.open_group(str(other), mode="w", attributes={"format": "something-else"})
     with pytest.raises(StoreError):
-        new_store(other, overwrite=True)
+        tiny.new_store(other, overwrite=True)
     with pytest.raises(StoreError):
         rks.open_store(other)
 
 
-def test_resume_with_other_spec_raises(tmp_path):
+def test_resume_with_other_spec_raises(tiny, tmp_path):
     path = tmp_path / "s.zarr"
-    new_store(path)
-    other = json.loads(json.dumps(SPEC))
+    tiny.new_store(path)
+    other = json.loads(json.dumps(tiny.SPEC))
     other["geometry"]["pixels_per_metre"] = 3.0
     with pytest.raises(StoreError, match="raster spec"):
-        rks.create_store(path, raster_spec=other, channel_names=CHANNELS, options={}, resume=True)
+        rks.create_store(
+            path, raster_spec=other, channel_names=tiny.CHANNELS, options={}, resume=True
+        )
     with pytest.raises(StoreError, match="codec"):
         other_codec = next(c for c in rks.RASTER_CODECS if c != rks.DEFAULT_RASTER_CODEC)
-        new_store(path, resume=True, raster_codec=other_codec)
+        tiny.new_store(path, resume=True, raster_codec=other_codec)
     with pytest.raises(StoreError, match="shard"):
-        new_store(path, resume=True, shard_samples=SHARD * 2)
-    new_store(path, resume=True)  # the same spec resumes
+        tiny.new_store(path, resume=True, shard_samples=tiny.SHARD * 2)
+    tiny.new_store(path, resume=True)  # the same spec resumes
 
 
-def test_writing_a_committed_part_again(tmp_path):
-    writer = new_store(tmp_path / "w.zarr")
-    write_parts(writer, {"00000": (3, 1, 0)})
+def test_writing_a_committed_part_again(tiny, tmp_path):
+    writer = tiny.new_store(tmp_path / "w.zarr")
+    tiny.write_parts(writer, {"00000": (3, 1, 0)})
     with pytest.raises(StoreError, match="already committed"):
-        rks.write_part(writer.url, "00000", *make_part(2, 1, 1))
-    samples, scenes = make_part(2, 1, 1)
+        rks.write_part(writer.url, "00000", *tiny.make_part(2, 1, 1))
+    samples, scenes = tiny.make_part(2, 1, 1)
     rks.write_part(writer.url, "00000", samples, scenes, overwrite=True)
     store = rks.open_store(writer.url)
     assert len(store) == 2
@@ -640,8 +590,8 @@ def test_writing_a_committed_part_again(tmp_path):
 # -------------------------------------------------------------- validation
 
 
-def _bad(mutate):
-    samples, scenes = make_part(4, 2, 0)
+def _bad(tiny, mutate):
+    samples, scenes = tiny.make_part(4, 2, 0)
     mutate(samples, scenes)
     return samples, scenes
 
@@ -664,9 +614,9 @@ def _bad(mutate):
         (lambda s, c: s.update(yaw=list(s["yaw"])), "numpy array"),
     ],
 )
-def test_schema_violations_raise_before_writing(tmp_path, mutate, message):
-    writer = new_store(tmp_path / "v.zarr")
-    samples, scenes = _bad(mutate)
+def test_schema_violations_raise_before_writing(tiny, tmp_path, mutate, message):
+    writer = tiny.new_store(tmp_path / "v.zarr")
+    samples, scenes = _bad(tiny, mutate)
     with pytest.raises(StoreError, match=message):
         rks.write_part(writer.url, "00000", samples, scenes)
     assert os.listdir(tmp_path / "v.zarr" / "parts") == ["zarr.json"]
@@ -676,56 +626,60 @@ def test_schema_violations_raise_before_writing(tmp_path, mutate, message):
     assert os.listdir(tmp_path / "v.zarr" / "parts") == ["zarr.json"]
 
 
-def test_bad_part_names(tmp_path):
-    writer = new_store(tmp_path / "n.zarr")
+def test_bad_part_names(tiny, tmp_path):
+    writer = tiny.new_store(tmp_path / "n.zarr")
     for name in (".tmp-x", "a/b", "", "../up"):
         with pytest.raises(StoreError, match="part name"):
-            rks.write_part(writer.url, name, *make_part(1, 1, 0))
+            rks.write_part(writer.url, name, *tiny.make_part(1, 1, 0))
     assert rks.part_name(17) == "00017"
     assert rks.part_name(123456) == "123456"
 
 
-def test_raster_shape_from_spec_or_argument(tmp_path):
+def test_raster_shape_from_spec_or_argument(tiny, tmp_path):
     spec = {"preset": "bare"}
     with pytest.raises(StoreError, match="raster_shape"):
-        rks.create_store(tmp_path / "a.zarr", raster_spec=spec, channel_names=CHANNELS, options={})
+        rks.create_store(
+            tmp_path / "a.zarr", raster_spec=spec, channel_names=tiny.CHANNELS, options={}
+        )
     w = rks.create_store(
         tmp_path / "b.zarr",
         raster_spec=spec,
-        channel_names=CHANNELS,
+        channel_names=tiny.CHANNELS,
         options={},
-        raster_shape=(C, H, W),
+        raster_shape=(tiny.C, tiny.H, tiny.W),
     )
-    assert w.attrs["raster_shape"] == [C, H, W]
+    assert w.attrs["raster_shape"] == [tiny.C, tiny.H, tiny.W]
     with pytest.raises(StoreError, match="disagrees"):
         rks.create_store(
             tmp_path / "d.zarr",
-            raster_spec=SPEC,
-            channel_names=CHANNELS,
+            raster_spec=tiny.SPEC,
+            channel_names=tiny.CHANNELS,
             options={},
-            raster_shape=(C, W, H),  # the spec's image_size is (width, height)
+            raster_shape=(tiny.C, tiny.W, tiny.H),  # the spec's image_size is (width, height)
         )
     w = rks.create_store(
         tmp_path / "e.zarr",
-        raster_spec=SPEC,
-        channel_names=CHANNELS,
+        raster_spec=tiny.SPEC,
+        channel_names=tiny.CHANNELS,
         options={},
-        raster_shape=(C, H, W),
+        raster_shape=(tiny.C, tiny.H, tiny.W),
     )
-    assert w.attrs["raster_shape"] == [C, H, W]
+    assert w.attrs["raster_shape"] == [tiny.C, tiny.H, tiny.W]
     with pytest.raises(StoreError, match="channel"):
-        rks.create_store(tmp_path / "c.zarr", raster_spec=SPEC, channel_names=["a"], options={})
+        rks.create_store(
+            tmp_path / "c.zarr", raster_spec=tiny.SPEC, channel_names=["a"], options={}
+        )
 
 
 # ---------------------------------------------------------- streaming writer
 
 
 @pytest.mark.parametrize("codec", ["zstd-3", "none", "blosc-zstd-bitshuffle"])
-def test_direct_shard_writer_matches_zarr_bytes(tmp_path, codec):
+def test_direct_shard_writer_matches_zarr_bytes(tiny, tmp_path, codec):
     """The part writer encodes shards itself: the files must be what zarr writes."""
-    writer = new_store(tmp_path / "d.zarr", raster_codec=codec)
-    n = SHARD + 3
-    samples, scenes = make_part(n, 2, 5)
+    writer = tiny.new_store(tmp_path / "d.zarr", raster_codec=codec)
+    n = tiny.SHARD + 3
+    samples, scenes = tiny.make_part(n, 2, 5)
     rks.write_part(writer.url, "00000", samples, scenes)
     ours = tmp_path / "d.zarr" / "parts" / "00000" / "raster"
     meta = json.loads((ours / "zarr.json").read_text())
@@ -734,7 +688,7 @@ def test_direct_shard_writer_matches_zarr_bytes(tmp_path, codec):
         shape=samples["raster"].shape,
         dtype="uint8",
         chunks=(1, *samples["raster"].shape[1:]),
-        shards=(SHARD, *samples["raster"].shape[1:]),
+        shards=(tiny.SHARD, *samples["raster"].shape[1:]),
         compressors=rk_format.zarr_compressors(rks.RASTER_CODECS[codec]),
         fill_value=0,
         config={"write_empty_chunks": True},
@@ -749,10 +703,10 @@ def test_direct_shard_writer_matches_zarr_bytes(tmp_path, codec):
     assert np.array_equal(arr[:], samples["raster"])
 
 
-def test_part_writer_streams_whole_shards(tmp_path, monkeypatch):
-    writer = new_store(tmp_path / "p.zarr")
-    n, s = 3 * SHARD + 5, 6
-    samples, scenes = make_part(n, s, 4)
+def test_part_writer_streams_whole_shards(tiny, tmp_path, monkeypatch):
+    writer = tiny.new_store(tmp_path / "p.zarr")
+    n, s = 3 * tiny.SHARD + 5, 6
+    samples, scenes = tiny.make_part(n, s, 4)
     sizes = []
     original = rks.PartWriter._flush_shard
 
@@ -762,7 +716,7 @@ def test_part_writer_streams_whole_shards(tmp_path, monkeypatch):
         original(self)
 
     monkeypatch.setattr(rks.PartWriter, "_flush_shard", spy)
-    cuts = [0, 3, 4, 4 + SHARD + 2, 2 * SHARD + 9, n]
+    cuts = [0, 3, 4, 4 + tiny.SHARD + 2, 2 * tiny.SHARD + 9, n]
     with rks.PartWriter(writer.url, "00000", {"source": "x"}) as pw:
         scene_done = 0
         for a, b in itertools.pairwise(cuts):
@@ -774,7 +728,7 @@ def test_part_writer_streams_whole_shards(tmp_path, monkeypatch):
             {k: v[:0] for k, v in samples.items()}, {k: v[scene_done:] for k, v in scenes.items()}
         )
         assert pw.n_samples == n and pw.n_scenes == s
-    assert sizes == [SHARD, SHARD, SHARD, 5]
+    assert sizes == [tiny.SHARD, tiny.SHARD, tiny.SHARD, 5]
     store = rks.open_store(writer.url)
     assert np.array_equal(store.get_batch(range(n))["raster"], samples["raster"])
     for k in ("future_xy", "scene_index", "object_id"):
@@ -782,10 +736,10 @@ def test_part_writer_streams_whole_shards(tmp_path, monkeypatch):
     assert [store.get_scene(i)["scenario_id"] for i in range(s)] == scenes["scenario_id"].tolist()
 
 
-def test_part_writer_aborts_on_exception(tmp_path):
-    writer = new_store(tmp_path / "ab.zarr")
+def test_part_writer_aborts_on_exception(tiny, tmp_path):
+    writer = tiny.new_store(tmp_path / "ab.zarr")
     with pytest.raises(RuntimeError), rks.PartWriter(writer.url, "00000") as pw:
-        pw.append(*make_part(2 * SHARD, 1, 0))
+        pw.append(*tiny.make_part(2 * tiny.SHARD, 1, 0))
         raise RuntimeError("worker failed")
     assert os.listdir(tmp_path / "ab.zarr" / "parts") == ["zarr.json"]
     assert len(rks.open_store(writer.url)) == 0
@@ -844,15 +798,15 @@ def test_forked_child_does_not_reuse_parent_handles(three_parts):
 # ---------------------------------------------------------------- fsspec
 
 
-def test_memory_store_round_trip():
+def test_memory_store_round_trip(tiny):
     url = f"memory://rasterkit-test-{uuid.uuid4().hex}.zarr"
     fs, root = fsspec.core.url_to_fs(url)
     try:
-        writer = new_store(url)
-        data = write_parts(writer, {"00001": (SHARD + 3, 2, 1), "00000": (4, 1, 0)})
+        writer = tiny.new_store(url)
+        data = tiny.write_parts(writer, {"00001": (tiny.SHARD + 3, 2, 1), "00000": (4, 1, 0)})
         # an uncommitted part in place (no rename on object stores) is invisible
         pw = rks.PartWriter(url, "00002")
-        pw.append(*make_part(SHARD, 1, 2))
+        pw.append(*tiny.make_part(tiny.SHARD, 1, 2))
         assert fs.exists(f"{root}/parts/00002/raster/c/0/0/0/0")
         writer.finalize()
         store = rks.open_store(url)
@@ -865,11 +819,11 @@ def test_memory_store_round_trip():
         slow = rks.open_store(url, fast=False)
         idx = list(range(len(store)))
         assert np.array_equal(store.get_batch(idx)["raster"], slow.get_batch(idx)["raster"])
-        assert store.attrs["raster"] == SPEC
+        assert store.attrs["raster"] == tiny.SPEC
         assert store.nbytes_on_disk() > 0
         clone = pickle.loads(pickle.dumps(store))
         assert np.array_equal(clone[-1]["raster"], want[-1]["raster"])
-        resumed = new_store(url, resume=True)
+        resumed = tiny.new_store(url, resume=True)
         assert resumed.completed_parts() == {"00000", "00001"}
         assert not fs.exists(f"{root}/parts/00002")
     finally:
@@ -877,9 +831,9 @@ def test_memory_store_round_trip():
             fs.rm(root, recursive=True)
 
 
-def test_compressed_rasters_round_trip_equals_get_raster(tmp_path):
-    writer = new_store(tmp_path / "c.zarr")
-    write_parts(writer, {"00000": (SHARD + 2, 2, 3), "00001": (3, 1, 4)})
+def test_compressed_rasters_round_trip_equals_get_raster(tiny, tmp_path):
+    writer = tiny.new_store(tmp_path / "c.zarr")
+    tiny.write_parts(writer, {"00000": (tiny.SHARD + 2, 2, 3), "00001": (3, 1, 4)})
     store = rks.open_store(writer.url)
     assert store.is_local
     chunks = store.compressed_rasters()
@@ -898,16 +852,16 @@ def test_compressed_rasters_round_trip_equals_get_raster(tmp_path):
     assert chunks.read(-1) == blobs[-1]
 
 
-def test_compressed_rasters_need_one_chunk_format(tmp_path):
+def test_compressed_rasters_need_one_chunk_format(tiny, tmp_path):
     """Parts whose chunks decode differently cannot share one decoder."""
-    writer = new_store(tmp_path / "m.zarr")
-    samples, _ = write_parts(writer, {"00000": (3, 1, 0), "00001": (2, 1, 1)})["00001"]
+    writer = tiny.new_store(tmp_path / "m.zarr")
+    samples, _ = tiny.write_parts(writer, {"00000": (3, 1, 0), "00001": (2, 1, 1)})["00001"]
     arr = zarr.open_group(writer.url, mode="r+")["parts/00001"].create_array(
         "raster",
         shape=samples["raster"].shape,
         dtype="uint8",
-        chunks=(1, C, H, W),
-        shards=(SHARD, C, H, W),
+        chunks=(1, tiny.C, tiny.H, tiny.W),
+        shards=(tiny.SHARD, tiny.C, tiny.H, tiny.W),
         compressors=None,
         overwrite=True,
     )

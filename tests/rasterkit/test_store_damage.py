@@ -24,7 +24,6 @@ import fsspec
 import numpy as np
 import pytest
 from click.testing import CliRunner, Result
-from test_store import SHARD, new_store, write_parts
 
 from rasterkit import store as rks
 from rasterkit.store import DamagedStoreError, UnfinalizedStoreWarning, verify_store
@@ -34,26 +33,37 @@ from rasterkit.store.location import Location
 from rasterkit.store.verify import MANIFEST_KEY, manifest_entry
 from rasterkit_cli.rasterkit import main as cli
 
-#: Part 00000 has three raster shards (the last one partial), part 00001 one.
-PARTS = {"00000": (2 * SHARD + 3, 3, 0), "00001": (5, 2, 1)}
 SMALL_ARRAYS = [k for k in rks.SCHEMA if k != "raster"]
 
 
 @pytest.fixture
-def store_path(tmp_path: Path) -> Path:
+def parts(tiny) -> dict[str, tuple[int, int, int]]:
+    """The parts {name: (n, s, seed)} of the stores here: part 00000 has three raster
+    shards (the last one partial), part 00001 one."""
+    return {"00000": (2 * tiny.SHARD + 3, 3, 0), "00001": (5, 2, 1)}
+
+
+@pytest.fixture
+def store_path(parts, tiny, tmp_path: Path) -> Path:
     """A finalized store of two parts."""
     path = tmp_path / "d.zarr"
-    writer = new_store(path)
-    write_parts(writer, PARTS)
+    writer = tiny.new_store(path)
+    tiny.write_parts(writer, parts)
     writer.finalize()
     return path
 
 
-def chunk_file(path: Path, part: str, field: str, k: int = 0) -> Path:
-    """Chunk (or shard) number ``k`` of array ``field`` of ``part``."""
-    n, s, _ = PARTS[part]
-    keys = chunk_keys(field, n if rks.SCHEMA[field].level == "sample" else s, SHARD)
-    return path / "parts" / part / field / keys[k]
+@pytest.fixture
+def chunk_file(tiny, parts) -> Callable[..., Path]:
+    """``chunk_file(path, part, field, k=0)``, for the stores of ``parts``."""
+
+    def chunk(path: Path, part: str, field: str, k: int = 0) -> Path:
+        """Chunk (or shard) number ``k`` of array ``field`` of ``part``."""
+        n, s, _ = parts[part]
+        keys = chunk_keys(field, n if rks.SCHEMA[field].level == "sample" else s, tiny.SHARD)
+        return path / "parts" / part / field / keys[k]
+
+    return chunk
 
 
 def run_cli(*args: str) -> Result:
@@ -96,26 +106,26 @@ def cut(file: Path, keep: float = 0.5) -> None:
 # ----------------------------------------------------------------- manifest
 
 
-def test_manifest_lists_every_file_of_each_part(store_path):
+def test_manifest_lists_every_file_of_each_part(parts, tiny, store_path):
     loc = Location(str(store_path))
-    for name, (n, s, _) in PARTS.items():
+    for name, (n, s, _) in parts.items():
         meta = json.loads((store_path / "parts" / name / "zarr.json").read_text())
         manifest = meta["attributes"][MANIFEST_KEY]
         assert manifest["checksum"] == "crc32c"
         on_disk = loc.file_sizes(f"parts/{name}")
         del on_disk["zarr.json"]
         assert set(manifest["files"]) == set(on_disk)
-        assert sorted(manifest["files"]) == sorted(expected_files(PartInfo(name, n, s), SHARD))
+        assert sorted(manifest["files"]) == sorted(expected_files(PartInfo(name, n, s), tiny.SHARD))
         for key, entry in manifest["files"].items():
             assert entry == manifest_entry((store_path / "parts" / name / key).read_bytes())
 
 
-def test_clean_store_verifies_clean(store_path):
+def test_clean_store_verifies_clean(parts, tiny, store_path):
     report = verify_store(str(store_path))
     assert report.ok and not report.notes and not report.unchecksummed
-    assert report.parts == 2 and report.samples == sum(p[0] for p in PARTS.values())
+    assert report.parts == 2 and report.samples == sum(p[0] for p in parts.values())
     assert report.files == sum(
-        len(expected_files(PartInfo(k, *v[:2]), SHARD)) for k, v in PARTS.items()
+        len(expected_files(PartInfo(k, *v[:2]), tiny.SHARD)) for k, v in parts.items()
     )
     result = run_cli("verify", str(store_path))
     assert result.exit_code == 0, result.output
@@ -130,7 +140,7 @@ def test_clean_store_verifies_clean(store_path):
 
 
 @pytest.mark.parametrize("field", SMALL_ARRAYS)
-def test_missing_chunk_of_a_small_array(store_path, field):
+def test_missing_chunk_of_a_small_array(chunk_file, store_path, field):
     chunk = chunk_file(store_path, "00000", field)
     chunk.unlink()
     key = chunk.relative_to(store_path).as_posix()
@@ -148,7 +158,7 @@ def test_missing_chunk_of_a_small_array(store_path, field):
 
 
 @pytest.mark.parametrize("fast", [True, False], ids=["direct", "zarr"])
-def test_missing_raster_shard(store_path, fast):
+def test_missing_raster_shard(chunk_file, tiny, store_path, fast):
     shard = chunk_file(store_path, "00000", "raster", 1)
     shard.unlink()
     key = shard.relative_to(store_path).as_posix()
@@ -156,7 +166,7 @@ def test_missing_raster_shard(store_path, fast):
     with pytest.raises(
         DamagedStoreError, match=f"array raster: chunk c/1/0/0/0 is missing .*{key}"
     ):
-        store.get_raster(SHARD)  # zarr alone would return zeros here
+        store.get_raster(tiny.SHARD)  # zarr alone would return zeros here
     assert problems(store_path) == [f"{key}: missing (chunk of array raster)"]
     assert_info_and_show_fail(store_path, "raster", key)
 
@@ -165,7 +175,7 @@ def test_missing_raster_shard(store_path, fast):
 
 
 @pytest.mark.parametrize("field", ["future_xy", "object_id", "scenario_id", "gt_trajectory"])
-def test_corrupt_chunk_bytes_of_a_small_array(store_path, field):
+def test_corrupt_chunk_bytes_of_a_small_array(chunk_file, store_path, field):
     chunk = chunk_file(store_path, "00000", field)
     chunk.write_bytes(b"\x07" * chunk.stat().st_size)  # same size, other bytes
     key = chunk.relative_to(store_path).as_posix()
@@ -178,7 +188,7 @@ def test_corrupt_chunk_bytes_of_a_small_array(store_path, field):
         assert_one_line_error(run_cli("info", str(store_path)), field, "does not decode")
 
 
-def test_corrupt_raster_chunk(store_path):
+def test_corrupt_raster_chunk(chunk_file, store_path):
     shard = chunk_file(store_path, "00000", "raster", 0)
     blob = bytearray(shard.read_bytes())
     blob[:8] = b"\x07" * 8  # the first sample's zstd frame header; the index stays intact
@@ -194,7 +204,7 @@ def test_corrupt_raster_chunk(store_path):
     assert_one_line_error(run_cli("show", str(store_path), "0", "-o", png), key, "does not decode")
 
 
-def test_flipped_bit_is_found_by_verify(store_path):
+def test_flipped_bit_is_found_by_verify(chunk_file, store_path):
     """Chunks without an inner checksum may decode after a bit flip: verify finds it."""
     chunk = chunk_file(store_path, "00001", "object_id")
     blob = bytearray(chunk.read_bytes())
@@ -204,7 +214,7 @@ def test_flipped_bit_is_found_by_verify(store_path):
     assert problem.startswith("parts/00001/object_id/c/0: checksum mismatch")
 
 
-def test_truncated_raster_shard(store_path):
+def test_truncated_raster_shard(chunk_file, store_path):
     shard = chunk_file(store_path, "00001", "raster", 0)
     cut(shard, 0.01)
     key = shard.relative_to(store_path).as_posix()
@@ -247,10 +257,10 @@ PART_DAMAGE: dict[str, tuple[Callable[[Path], None], str]] = {
 
 
 @pytest.mark.parametrize("kind", list(PART_DAMAGE))
-def test_lost_part_fails_to_open(store_path, kind):
+def test_lost_part_fails_to_open(parts, store_path, kind):
     damage, why = PART_DAMAGE[kind]
     damage(store_path)
-    n, s, _ = PARTS["00001"]
+    n, s, _ = parts["00001"]
     with pytest.raises(DamagedStoreError) as err:
         rks.open_store(store_path)
     message = str(err.value)
@@ -309,10 +319,10 @@ def test_root_attributes_with_another_raster_shape(store_path):
 # ----------------------------------------------- unfinished and older stores
 
 
-def test_unfinalized_store_opens_with_its_committed_parts_and_a_warning(tmp_path):
+def test_unfinalized_store_opens_with_its_committed_parts_and_a_warning(parts, tiny, tmp_path):
     path = tmp_path / "u.zarr"
-    writer = new_store(path)
-    data = write_parts(writer, PARTS)
+    writer = tiny.new_store(path)
+    data = tiny.write_parts(writer, parts)
     shutil.rmtree(path / "parts" / "00001")  # e.g. rewritten by a running conversion
     with pytest.warns(UnfinalizedStoreWarning, match="not finalized.*part 00001"):
         store = rks.open_store(path)
@@ -335,7 +345,7 @@ def _strip_manifests(path: Path) -> None:
         meta_path.write_text(json.dumps(meta, indent=2))
 
 
-def test_store_without_manifest_verifies_presence_and_decoding(store_path):
+def test_store_without_manifest_verifies_presence_and_decoding(chunk_file, store_path):
     _strip_manifests(store_path)
     report = verify_store(str(store_path))
     assert report.ok and report.unchecksummed == ["00000", "00001"]
@@ -377,12 +387,12 @@ def test_resume_rewrites_a_lost_part(tmp_path):
 # ------------------------------------------------------------- object stores
 
 
-def test_memory_store_lists_each_part_once_and_verifies(monkeypatch):
+def test_memory_store_lists_each_part_once_and_verifies(parts, tiny, monkeypatch):
     url = f"memory://rasterkit-damage-{uuid.uuid4().hex}.zarr"
     fs, root = fsspec.core.url_to_fs(url)
     try:
-        writer = new_store(url)
-        write_parts(writer, PARTS)
+        writer = tiny.new_store(url)
+        tiny.write_parts(writer, parts)
         writer.finalize()
         assert verify_store(url).ok
         listings: list[str] = []
