@@ -5,7 +5,8 @@ Each works on a converted store or on TFRecord shards rasterized on the fly, and
 (one store, or shards: paths, globs, directories, fsspec URLs; repeatable for shards),
 the conversion's options for shards (:func:`shard_options`: ``--preset``, ``--layers``,
 ``--param``, ``--select``, ``--limit``, ``--womd-version``, ``--input-format``,
-``--skip-bad-records``, declared once in :class:`~rasterkit.presets.SpecOptions` and
+``--skip-bad-records``, ``--scene-limit``, declared once in
+:class:`~rasterkit.presets.SpecOptions` and
 :class:`~rasterkit.convert.ConvertOptions`) and ``--predictions`` (the ``.npz`` that
 ``motioncnn predict`` writes, or any model's predictions with the same keys) are declared
 here once, with the functions that open them; :func:`load_predictions` is also where
@@ -56,13 +57,21 @@ store_option: Callable[[F], F] = click.option(
 
 
 #: The options of reading TFRecord shards, as the training options offer them.
-READ_FIELDS = (*SPEC_FIELDS, "selection", "limit", "version", "input_format", "skip_bad_records")
+READ_FIELDS = (
+    *SPEC_FIELDS,
+    "selection",
+    "limit",
+    "version",
+    "input_format",
+    "skip_bad_records",
+    "scene_limits",
+)
 
 #: The conversion's options for TFRecord shard input (``--preset``, ``--layers``,
 #: ``--param``, ``--select``, ``--limit``, ``--womd-version``, ``--input-format``,
-#: ``--skip-bad-records``), as :class:`~motioncnn_model.config.TrainConfig` offers them
-#: (declared once, in
-#: :class:`~rasterkit.presets.SpecOptions` and :class:`~rasterkit.convert.ConvertOptions`).
+#: ``--skip-bad-records``, ``--scene-limit``), as :class:`~motioncnn_model.config.TrainConfig`
+#: offers them (declared once, in :class:`~rasterkit.presets.SpecOptions` and
+#: :class:`~rasterkit.convert.ConvertOptions`).
 shard_options: Callable[[F], F] = config_options(TrainConfig, only=READ_FIELDS)
 
 
@@ -100,14 +109,9 @@ def convert_options(
         raise click.BadParameter(str(exc), param_hint="--param") from None
     except LayerError as exc:
         raise click.ClickException(str(exc)) from None
-    return ConvertOptions(
-        spec=raster_spec,
-        selection=values["selection"],
-        limit=values["limit"],
-        version=values["version"],
-        input_format=values["input_format"],
-        skip_bad_records=values["skip_bad_records"],
-    )
+    read = {k: values[k] for k in READ_FIELDS if k not in SPEC_FIELDS}
+    read["scene_limits"] = list(read["scene_limits"])
+    return ConvertOptions(spec=raster_spec, **read)
 
 
 def predictions_option(required: bool = True) -> Callable[[F], F]:

@@ -14,8 +14,8 @@ is a path, and whether a resumed run may change it). From that one declaration:
 
 Adding an option is one new field here (and the code that uses it). The options of
 TFRecord shard input (``--preset``, ``--layers``, ``--param``, ``--select``, ``--limit``,
-``--womd-version``, ``--input-format``, ``--skip-bad-records``) are the conversion's,
-offered here with :func:`~rasterkit.options.option_like` (declared once, in
+``--womd-version``, ``--input-format``, ``--skip-bad-records``, ``--scene-limit``) are
+the conversion's, offered here with :func:`~rasterkit.options.option_like` (declared once, in
 :class:`~rasterkit.presets.SpecOptions` and :class:`~rasterkit.convert.ConvertOptions`);
 :meth:`TrainConfig.convert_options` turns them into the conversion's options.
 """
@@ -88,6 +88,9 @@ class TrainConfig:
     version: str | None = option_like(ConvertOptions, "version", help_prefix=_SHARDS)
     input_format: str = option_like(ConvertOptions, "input_format", help_prefix=_SHARDS)
     skip_bad_records: bool = option_like(ConvertOptions, "skip_bad_records", help_prefix=_SHARDS)
+    scene_limits: list[str] = option_like(  # noqa: RUF009
+        ConvertOptions, "scene_limits", help_prefix=_SHARDS
+    )
     shuffle_window: int = option(
         DEFAULT_WINDOW,
         help=_SHARDS + "global batches per shuffle window: scenes are shuffled, then their "
@@ -217,6 +220,7 @@ class TrainConfig:
             version=self.version,
             input_format=self.input_format,
             skip_bad_records=self.skip_bad_records,
+            scene_limits=list(self.scene_limits),
         )
 
     def shard_options_given(self) -> list[str]:
@@ -238,6 +242,7 @@ SHARD_OPTIONS: tuple[str, ...] = (
     "version",
     "input_format",
     "skip_bad_records",
+    "scene_limits",
     "shuffle_window",
     "aug_rotate",
     "aug_shift",

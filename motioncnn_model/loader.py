@@ -268,9 +268,9 @@ class BatchLoader:
         # batches per worker, in whole windows.
         items = max(1, -(-self.prefetch // self.sampler.window))
         self._ring: SharedRing | None = None
-        if self.transport == "raw":  # each worker's items in flight, one being drawn, one here
+        if self.transport == "raw":  # per worker: its items in flight, one in this process
             window = self.sampler.window * self.sampler.batch_size
-            self._ring = SharedRing(workers, items + 2, window, self.dataset.raster_shape)
+            self._ring = SharedRing(workers, items + 1, window, self.dataset.raster_shape)
         self._source = WorkerSource(rasters, self.dataset.indices, self.transport, self._ring)
         return DataLoader(
             self._source,

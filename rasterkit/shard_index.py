@@ -129,7 +129,8 @@ class ShardIndex:
     ``fields``: every sample's small fields, keyed as in a store part
     (:data:`~rasterkit.store.format.SMALL_SAMPLE_FIELDS`, ``scene_index`` counting the
     shard's scenes that have samples). ``scenario_id`` and ``scene_record`` (the record
-    index) per such scene. ``records``: records read (``limit`` applied).
+    index) per such scene. ``records``: records read (``limit`` applied). ``format``: the
+    shard's record format as the parsing pass found it (None if no record parsed).
     """
 
     source: str
@@ -139,6 +140,7 @@ class ShardIndex:
     fields: dict[str, np.ndarray]
     scenario_id: np.ndarray
     scene_record: np.ndarray
+    format: str | None = None
     skipped: dict[str, int] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
     #: Seconds spent on the framing and parsing passes here (0 where they were cached).
@@ -229,6 +231,7 @@ def _parse_pass(source: str, options: ConvertOptions) -> dict[str, Any]:
         "fields": fields,
         "scenario_id": np.array(scenario_id, dtype=str) if scenario_id else np.zeros(0, "U1"),
         "scene_record": np.array(scene_record, np.int32),
+        "format": shard.format,
         "skipped": dict(sorted(skipped.items())),
         "warnings": warnings,
     }
@@ -331,6 +334,7 @@ def _load_samples(where: Path | None, name: str) -> dict[str, Any] | None:
                 "fields": fields,
                 "scenario_id": data["scenario_id"],
                 "scene_record": data["scene_record"],
+                "format": meta.get("format"),
                 "skipped": meta["skipped"],
                 "warnings": meta["warnings"],
             }
@@ -339,7 +343,7 @@ def _load_samples(where: Path | None, name: str) -> dict[str, Any] | None:
 
 
 def _write_samples(f: Any, samples: Mapping[str, Any], key: Mapping[str, Any]) -> None:
-    meta = {k: samples[k] for k in ("records", "skipped", "warnings")}
+    meta = {k: samples[k] for k in ("records", "format", "skipped", "warnings")}
     arrays = {f"field.{k}": v for k, v in samples["fields"].items()}
     np.savez(
         f,

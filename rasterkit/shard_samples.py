@@ -36,6 +36,7 @@ from rasterkit.samples import sample_arrays, scene_arrays
 from rasterkit.scene import Scene
 from rasterkit.shard_index import ShardIndex, fingerprint, index_shards
 from rasterkit.store.format import N_AGENT_SLOTS, SCHEMA, SMALL_SAMPLE_FIELDS, part_name
+from rasterkit.womd.formats import ShardFormat
 from rasterkit.womd.tfrecord import is_url, open_source, read_record_at, resolve_inputs
 
 __all__ = ["FrameAdjust", "ShardSamples", "is_store", "open_samples", "open_shards"]
@@ -87,11 +88,12 @@ class ShardSamples:
         self._pid = os.getpid()
         self._files: OrderedDict[int, IO[bytes]] = OrderedDict()
         self._scenes: OrderedDict[tuple[int, int], Scene] = OrderedDict()
+        self._formats: dict[int, ShardFormat] = {}
         self._rasterizer: Rasterizer | None = None
 
     def __getstate__(self) -> dict[str, Any]:
         state = dict(self.__dict__)
-        for k in ("_files", "_scenes", "_rasterizer", "_pid"):
+        for k in ("_files", "_scenes", "_formats", "_rasterizer", "_pid"):
             state.pop(k)
         return state
 
@@ -177,6 +179,9 @@ class ShardSamples:
             out["global_scene_index"] = offsets + out["scene_index"].astype(np.int64)
             ids = np.concatenate([ix.scenario_id for ix in self.indexes])
             out["scenario_id"] = ids[out["global_scene_index"]]
+            for k, ix in enumerate(self.indexes):  # views into the global arrays, not copies
+                a, b = int(self._starts[k]), int(self._starts[k + 1])
+                ix.fields = {name: out[name][a:b] for name in SMALL_SAMPLE_FIELDS}
             self._fields = out
         return self._fields
 
@@ -227,7 +232,12 @@ class ShardSamples:
             return scene
         ix = self.indexes[k]
         raw = read_record_at(self._file(k), int(ix.offsets[record]), ix.source, record)
-        scene = _parse_or_skip(raw, ix.source, record, self.options, Counter(), [])
+        shard = self._formats.get(k)
+        if shard is None:  # read the shard in the format its parsing pass found
+            given = ix.format or self.options.input_format
+            shard = ShardFormat(given, version=self.options.version, source=ix.source)
+            self._formats[k] = shard
+        scene = _parse_or_skip(raw, ix.source, record, self.options, Counter(), [], shard)
         if scene is None:
             raise RecordError("no longer parses, yet it did when indexed", ix.source, record)
         self._scenes[key] = scene

@@ -156,6 +156,18 @@ def test_synthetic_shards_equal_the_store_in_other_modes(
     assert_identical(out, open_shards(shards_of(small_store), options))
 
 
+def test_scenario_proto_shards_equal_the_converted_store(small_store: str, tmp_path: Path) -> None:
+    from rasterkit.womd.synthetic_scenario import write_scenario_shard
+
+    shard = write_scenario_shard(tmp_path / "scenario.tfrecord-00000-of-00001", 2, seed=5)
+    options = options_of(small_store)
+    out = str(tmp_path / "scenario.zarr")
+    convert([shard], out, options)
+    samples = open_shards([shard], options)
+    assert samples.indexes[0].format == "scenario"
+    assert_identical(out, samples)
+
+
 @pytest.mark.real
 def test_real_record_equals_the_converted_store(real_store: str, real_record: Path) -> None:
     assert_identical(real_store, open_shards([str(real_record)], options_of(real_store)))
@@ -187,6 +199,20 @@ def test_loader_batches_equal_store_batches(small_store: str, workers: int, tran
         assert same_value(b["yaw"], meta["yaw"])
         seen.extend(b["index"].tolist())
     assert len(seen) == len(set(seen)) == sampler.batches_per_epoch() * 5
+
+
+def test_raw_buffers_are_reused_once_released() -> None:
+    from motioncnn_model.transport import SharedRing
+
+    ring = SharedRing(0, 2, 4, (2, 3, 3))
+    a, token_a = ring.take(4)
+    b, _ = ring.take(3)
+    assert a.data_ptr() != b.data_ptr()
+    ring.release(token_a, a)
+    again, _ = ring.take(2)  # slot 0 again, released: the same memory
+    assert again.data_ptr() == a.data_ptr() and again.shape[0] == 2
+    fresh, _ = ring.take(4)  # slot 1: never released, so not overwritten
+    assert fresh.data_ptr() != b.data_ptr()
 
 
 # ----------------------------------------------------------------------- the index
