@@ -11,12 +11,17 @@ cheap (no torch); the submodules need torch and timm (the ``model`` extra):
   unnormalised sum over valid steps (the objective behind the published numbers, and
   the true likelihood of the model); ``"valid_steps"`` divides by the number of valid
   steps (see the module doc for the trade-off).
-* :mod:`motioncnn_model.dataset` -- :class:`~motioncnn_model.dataset.MotionDataset` over
-  one or several stores.
+* :mod:`motioncnn_model.dataset` -- :class:`~motioncnn_model.dataset.SampleDataset`, the
+  dataset interface, and :class:`~motioncnn_model.dataset.MotionDataset` over one or
+  several stores; :mod:`motioncnn_model.shard_dataset` --
+  :class:`~motioncnn_model.shard_dataset.ShardDataset` over TFRecord shards, rasterized
+  in the loader; :func:`motioncnn_model.inputs.open_dataset` opens either from paths.
 * :mod:`motioncnn_model.sampler` -- :class:`~motioncnn_model.sampler.EpochBatchSampler`
-  (seeded, epoch-aware, rank-split, resumable).
+  (seeded, epoch-aware, rank-split, resumable; scene-grouped for shards).
 * :mod:`motioncnn_model.loader` -- :class:`~motioncnn_model.loader.BatchLoader` (uint8
-  to the device, ``/255`` there; compressed chunks from the workers).
+  to the device, ``/255`` there; compressed chunks from the workers, or rasters drawn
+  there: :mod:`motioncnn_model.transport`); :mod:`motioncnn_model.augment` -- the
+  per-sample seeded draws and the frame augmentation of shard input.
 * :mod:`motioncnn_model.config` -- :class:`~motioncnn_model.config.TrainConfig`, every
   training option declared once (help, default, whether a resume may change it), and
   the resume rules.
@@ -42,6 +47,7 @@ __all__ = [
     "EpochBatchSampler",
     "MotionCNN",
     "MotionDataset",
+    "ShardDataset",
     "TrainConfig",
     "Trainer",
     "load_model",
@@ -53,6 +59,7 @@ _LAZY = {
     "EpochBatchSampler": "motioncnn_model.sampler",
     "MotionDataset": "motioncnn_model.dataset",
     "MotionCNN": "motioncnn_model.model",
+    "ShardDataset": "motioncnn_model.shard_dataset",
     "TrainConfig": "motioncnn_model.config",
     "Trainer": "motioncnn_model.train",
     "load_model": "motioncnn_model.checkpoint",

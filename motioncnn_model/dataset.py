@@ -71,7 +71,9 @@ def as_stores(stores: StoreLike | Sequence[StoreLike]) -> list[Store]:
 
 class RasterSource(Protocol):
     """What a loader's workers read rasters with (:attr:`SampleDataset.rasters`):
-    picklable, cheap to send, opening its files lazily in each process."""
+    picklable, cheap to send, opening its files lazily in each process. A source whose
+    :meth:`compressed_supported` is True also offers ``fetch_compressed`` and
+    ``decode_compressed`` (:class:`StoreRasters`)."""
 
     shape: tuple[int, int, int]
 
