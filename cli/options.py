@@ -24,8 +24,7 @@ from typing import Any, TypeVar
 
 import click
 
-from motioncnn_model.config import stores_of
-from rasterkit.options import DeclaredOption, declared_options
+from rasterkit.options import DeclaredOption, absolute_paths, declared_options
 
 __all__ = [
     "batch_size_option",
@@ -161,7 +160,7 @@ def config_values(
         if d.multiple:
             value = list(value)
         if value is not None and d.spec.path == "store":
-            value = stores_of(value)
+            value = absolute_paths(value)
         elif value is not None and d.spec.path in ("file", "dir"):
             value = os.path.abspath(value)
         values[d.name] = value

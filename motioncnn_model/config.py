@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -40,7 +40,6 @@ __all__ = [
     "TrainConfig",
     "check_resume",
     "merge_resume_options",
-    "stores_of",
 ]
 
 #: The paper's schedule length: 60 epochs of 5,675 iterations (1/8 of WOMD, batch 48).
@@ -276,8 +275,3 @@ def merge_resume_options(saved: Mapping[str, Any], given: Mapping[str, Any]) -> 
     base = dict(saved)
     base.update(given)
     return TrainConfig.from_dict(base)
-
-
-def stores_of(paths: Sequence[str]) -> list[str]:
-    """Absolute store paths (URLs kept), for configs that survive a change of cwd."""
-    return [p if "://" in p else os.path.abspath(p) for p in paths]

@@ -12,12 +12,20 @@ an option is one new field.
 from __future__ import annotations
 
 import dataclasses
+import os
 import typing
-from collections.abc import Collection
+from collections.abc import Collection, Sequence
 from dataclasses import MISSING, dataclass
 from typing import Any, Literal
 
-__all__ = ["DeclaredOption", "Option", "declared_options", "option", "option_like"]
+__all__ = [
+    "DeclaredOption",
+    "Option",
+    "absolute_paths",
+    "declared_options",
+    "option",
+    "option_like",
+]
 
 #: The key of the :class:`Option` in a field's metadata.
 OPTION_KEY = "option"
@@ -150,3 +158,9 @@ def declared_options(cls: type, *, exclude: Collection[str] = ()) -> tuple[Decla
             )
         )
     return tuple(out)
+
+
+def absolute_paths(paths: Sequence[str]) -> list[str]:
+    """Absolute local paths, URLs kept as given: the stored value of an option declared
+    ``path="store"``, so that a run's options survive a change of working directory."""
+    return [p if "://" in p else os.path.abspath(p) for p in paths]
