@@ -18,7 +18,7 @@ FILE_NAME = "rasterkit/tfexample/example.proto"
 _FDP = descriptor_pb2.FieldDescriptorProto
 
 
-def _field(
+def add_field(
     msg: descriptor_pb2.DescriptorProto,
     name: str,
     number: int,
@@ -28,6 +28,7 @@ def _field(
     packed: bool = False,
     oneof_index: int | None = None,
 ) -> None:
+    """Declare field ``name`` = ``number`` of message ``msg`` in a descriptor built in code."""
     field = msg.field.add(name=name, number=number, type=ftype, label=label)
     if type_name is not None:
         field.type_name = type_name
@@ -42,37 +43,38 @@ def _file_descriptor() -> descriptor_pb2.FileDescriptorProto:
     rep = _FDP.LABEL_REPEATED
 
     bytes_list = fdp.message_type.add(name="BytesList")
-    _field(bytes_list, "value", 1, _FDP.TYPE_BYTES, rep)
+    add_field(bytes_list, "value", 1, _FDP.TYPE_BYTES, rep)
 
     float_list = fdp.message_type.add(name="FloatList")
-    _field(float_list, "value", 1, _FDP.TYPE_FLOAT, rep, packed=True)
+    add_field(float_list, "value", 1, _FDP.TYPE_FLOAT, rep, packed=True)
 
     int64_list = fdp.message_type.add(name="Int64List")
-    _field(int64_list, "value", 1, _FDP.TYPE_INT64, rep, packed=True)
+    add_field(int64_list, "value", 1, _FDP.TYPE_INT64, rep, packed=True)
 
     feature = fdp.message_type.add(name="Feature")
     feature.oneof_decl.add(name="kind")
-    _field(feature, "bytes_list", 1, _FDP.TYPE_MESSAGE, type_name=f".{PACKAGE}.BytesList",
+    add_field(feature, "bytes_list", 1, _FDP.TYPE_MESSAGE, type_name=f".{PACKAGE}.BytesList",
            oneof_index=0)  # fmt: skip
-    _field(feature, "float_list", 2, _FDP.TYPE_MESSAGE, type_name=f".{PACKAGE}.FloatList",
+    add_field(feature, "float_list", 2, _FDP.TYPE_MESSAGE, type_name=f".{PACKAGE}.FloatList",
            oneof_index=0)  # fmt: skip
-    _field(feature, "int64_list", 3, _FDP.TYPE_MESSAGE, type_name=f".{PACKAGE}.Int64List",
+    add_field(feature, "int64_list", 3, _FDP.TYPE_MESSAGE, type_name=f".{PACKAGE}.Int64List",
            oneof_index=0)  # fmt: skip
 
     features = fdp.message_type.add(name="Features")
     entry = features.nested_type.add(name="FeatureEntry")
     entry.options.map_entry = True
-    _field(entry, "key", 1, _FDP.TYPE_STRING)
-    _field(entry, "value", 2, _FDP.TYPE_MESSAGE, type_name=f".{PACKAGE}.Feature")
-    _field(features, "feature", 1, _FDP.TYPE_MESSAGE, rep,
+    add_field(entry, "key", 1, _FDP.TYPE_STRING)
+    add_field(entry, "value", 2, _FDP.TYPE_MESSAGE, type_name=f".{PACKAGE}.Feature")
+    add_field(features, "feature", 1, _FDP.TYPE_MESSAGE, rep,
            type_name=f".{PACKAGE}.Features.FeatureEntry")  # fmt: skip
 
     example = fdp.message_type.add(name="Example")
-    _field(example, "features", 1, _FDP.TYPE_MESSAGE, type_name=f".{PACKAGE}.Features")
+    add_field(example, "features", 1, _FDP.TYPE_MESSAGE, type_name=f".{PACKAGE}.Features")
     return fdp
 
 
-def _message_class(descriptor):  # type: ignore[no-untyped-def]
+def message_class(descriptor):  # type: ignore[no-untyped-def]
+    """The message class of ``descriptor`` (across protobuf versions)."""
     get = getattr(message_factory, "GetMessageClass", None)
     if get is not None:  # protobuf >= 4.21
         return get(descriptor)
@@ -82,11 +84,11 @@ def _message_class(descriptor):  # type: ignore[no-untyped-def]
 POOL = descriptor_pool.DescriptorPool()
 FILE_DESCRIPTOR = POOL.Add(_file_descriptor())
 
-BytesList = _message_class(POOL.FindMessageTypeByName(f"{PACKAGE}.BytesList"))
-FloatList = _message_class(POOL.FindMessageTypeByName(f"{PACKAGE}.FloatList"))
-Int64List = _message_class(POOL.FindMessageTypeByName(f"{PACKAGE}.Int64List"))
-Feature = _message_class(POOL.FindMessageTypeByName(f"{PACKAGE}.Feature"))
-Features = _message_class(POOL.FindMessageTypeByName(f"{PACKAGE}.Features"))
-Example = _message_class(POOL.FindMessageTypeByName(f"{PACKAGE}.Example"))
+BytesList = message_class(POOL.FindMessageTypeByName(f"{PACKAGE}.BytesList"))
+FloatList = message_class(POOL.FindMessageTypeByName(f"{PACKAGE}.FloatList"))
+Int64List = message_class(POOL.FindMessageTypeByName(f"{PACKAGE}.Int64List"))
+Feature = message_class(POOL.FindMessageTypeByName(f"{PACKAGE}.Feature"))
+Features = message_class(POOL.FindMessageTypeByName(f"{PACKAGE}.Features"))
+Example = message_class(POOL.FindMessageTypeByName(f"{PACKAGE}.Example"))
 
 __all__ = ["BytesList", "Example", "Feature", "Features", "FloatList", "Int64List"]

@@ -17,13 +17,14 @@ No TensorFlow, no Waymo package: protobuf only, like :mod:`rasterkit.womd.exampl
 
 from __future__ import annotations
 
-from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+from google.protobuf import descriptor_pb2, descriptor_pool
+
+from rasterkit.womd.example_pb import add_field, message_class
 
 PACKAGE = "rasterkit.womd_scenario"
 FILE_NAME = "rasterkit/womd_scenario/scenario.proto"
 
 _FDP = descriptor_pb2.FieldDescriptorProto
-_OPT = _FDP.LABEL_OPTIONAL
 _REP = _FDP.LABEL_REPEATED
 _DOUBLE, _FLOAT, _INT32, _INT64 = (
     _FDP.TYPE_DOUBLE,
@@ -93,25 +94,6 @@ def _name(message: str) -> str:
     return f".{PACKAGE}.{message}"
 
 
-def _field(
-    msg: descriptor_pb2.DescriptorProto,
-    name: str,
-    number: int,
-    ftype: int,
-    label: int = _OPT,
-    type_name: str | None = None,
-    packed: bool = False,
-    oneof_index: int | None = None,
-) -> None:
-    field = msg.field.add(name=name, number=number, type=ftype, label=label)
-    if type_name is not None:
-        field.type_name = type_name
-    if packed:
-        field.options.packed = True
-    if oneof_index is not None:
-        field.oneof_index = oneof_index
-
-
 def _enum(msg: descriptor_pb2.DescriptorProto, name: str, values: dict[str, int]) -> None:
     enum = msg.enum_type.add(name=name)
     for value_name, number in values.items():
@@ -123,46 +105,46 @@ def _file_descriptor() -> descriptor_pb2.FileDescriptorProto:
 
     # ---------------------------------------------------------------- map.proto
     point = fdp.message_type.add(name="MapPoint")
-    _field(point, "x", 1, _DOUBLE)
-    _field(point, "y", 2, _DOUBLE)
-    _field(point, "z", 3, _DOUBLE)
+    add_field(point, "x", 1, _DOUBLE)
+    add_field(point, "y", 2, _DOUBLE)
+    add_field(point, "z", 3, _DOUBLE)
 
     lane_state = fdp.message_type.add(name="TrafficSignalLaneState")
     _enum(lane_state, "State", LANE_STATES)
-    _field(lane_state, "lane", 1, _INT64)
-    _field(lane_state, "state", 2, _ENUM, type_name=_name("TrafficSignalLaneState.State"))
-    _field(lane_state, "stop_point", 3, _MESSAGE, type_name=_name("MapPoint"))
+    add_field(lane_state, "lane", 1, _INT64)
+    add_field(lane_state, "state", 2, _ENUM, type_name=_name("TrafficSignalLaneState.State"))
+    add_field(lane_state, "stop_point", 3, _MESSAGE, type_name=_name("MapPoint"))
 
     lane = fdp.message_type.add(name="LaneCenter")
     _enum(lane, "LaneType", LANE_TYPES)
-    _field(lane, "speed_limit_mph", 1, _DOUBLE)
-    _field(lane, "type", 2, _ENUM, type_name=_name("LaneCenter.LaneType"))
-    _field(lane, "interpolating", 3, _BOOL)
-    _field(lane, "polyline", 8, _MESSAGE, _REP, type_name=_name("MapPoint"))
-    _field(lane, "entry_lanes", 9, _INT64, _REP, packed=True)
-    _field(lane, "exit_lanes", 10, _INT64, _REP, packed=True)
+    add_field(lane, "speed_limit_mph", 1, _DOUBLE)
+    add_field(lane, "type", 2, _ENUM, type_name=_name("LaneCenter.LaneType"))
+    add_field(lane, "interpolating", 3, _BOOL)
+    add_field(lane, "polyline", 8, _MESSAGE, _REP, type_name=_name("MapPoint"))
+    add_field(lane, "entry_lanes", 9, _INT64, _REP, packed=True)
+    add_field(lane, "exit_lanes", 10, _INT64, _REP, packed=True)
 
     road_edge = fdp.message_type.add(name="RoadEdge")
     _enum(road_edge, "RoadEdgeType", ROAD_EDGE_TYPES)
-    _field(road_edge, "type", 1, _ENUM, type_name=_name("RoadEdge.RoadEdgeType"))
-    _field(road_edge, "polyline", 2, _MESSAGE, _REP, type_name=_name("MapPoint"))
+    add_field(road_edge, "type", 1, _ENUM, type_name=_name("RoadEdge.RoadEdgeType"))
+    add_field(road_edge, "polyline", 2, _MESSAGE, _REP, type_name=_name("MapPoint"))
 
     road_line = fdp.message_type.add(name="RoadLine")
     _enum(road_line, "RoadLineType", ROAD_LINE_TYPES)
-    _field(road_line, "type", 1, _ENUM, type_name=_name("RoadLine.RoadLineType"))
-    _field(road_line, "polyline", 2, _MESSAGE, _REP, type_name=_name("MapPoint"))
+    add_field(road_line, "type", 1, _ENUM, type_name=_name("RoadLine.RoadLineType"))
+    add_field(road_line, "polyline", 2, _MESSAGE, _REP, type_name=_name("MapPoint"))
 
     stop_sign = fdp.message_type.add(name="StopSign")
-    _field(stop_sign, "lane", 1, _INT64, _REP)
-    _field(stop_sign, "position", 2, _MESSAGE, type_name=_name("MapPoint"))
+    add_field(stop_sign, "lane", 1, _INT64, _REP)
+    add_field(stop_sign, "position", 2, _MESSAGE, type_name=_name("MapPoint"))
 
     for polygon_message in ("Crosswalk", "SpeedBump", "Driveway"):
         msg = fdp.message_type.add(name=polygon_message)
-        _field(msg, "polygon", 1, _MESSAGE, _REP, type_name=_name("MapPoint"))
+        add_field(msg, "polygon", 1, _MESSAGE, _REP, type_name=_name("MapPoint"))
 
     feature = fdp.message_type.add(name="MapFeature")
     feature.oneof_decl.add(name="feature_data")
-    _field(feature, "id", 1, _INT64)
+    add_field(feature, "id", 1, _INT64)
     messages = {
         "lane": "LaneCenter",
         "road_line": "RoadLine",
@@ -173,55 +155,52 @@ def _file_descriptor() -> descriptor_pb2.FileDescriptorProto:
         "driveway": "Driveway",
     }
     for field_name, number in MAP_FEATURE_FIELDS.items():
-        _field(feature, field_name, number, _MESSAGE, type_name=_name(messages[field_name]),
+        add_field(feature, field_name, number, _MESSAGE, type_name=_name(messages[field_name]),
                oneof_index=0)  # fmt: skip
 
     # ---------------------------------------------------------------- scenario.proto
     state = fdp.message_type.add(name="ObjectState")
-    _field(state, "center_x", 2, _DOUBLE)
-    _field(state, "center_y", 3, _DOUBLE)
-    _field(state, "center_z", 4, _DOUBLE)
-    _field(state, "length", 5, _FLOAT)
-    _field(state, "width", 6, _FLOAT)
-    _field(state, "height", 7, _FLOAT)
-    _field(state, "heading", 8, _FLOAT)
-    _field(state, "velocity_x", 9, _FLOAT)
-    _field(state, "velocity_y", 10, _FLOAT)
-    _field(state, "valid", 11, _BOOL)
+    add_field(state, "center_x", 2, _DOUBLE)
+    add_field(state, "center_y", 3, _DOUBLE)
+    add_field(state, "center_z", 4, _DOUBLE)
+    add_field(state, "length", 5, _FLOAT)
+    add_field(state, "width", 6, _FLOAT)
+    add_field(state, "height", 7, _FLOAT)
+    add_field(state, "heading", 8, _FLOAT)
+    add_field(state, "velocity_x", 9, _FLOAT)
+    add_field(state, "velocity_y", 10, _FLOAT)
+    add_field(state, "valid", 11, _BOOL)
 
     track = fdp.message_type.add(name="Track")
     _enum(track, "ObjectType", OBJECT_TYPES)
-    _field(track, "id", 1, _INT32)
-    _field(track, "object_type", 2, _ENUM, type_name=_name("Track.ObjectType"))
-    _field(track, "states", 3, _MESSAGE, _REP, type_name=_name("ObjectState"))
+    add_field(track, "id", 1, _INT32)
+    add_field(track, "object_type", 2, _ENUM, type_name=_name("Track.ObjectType"))
+    add_field(track, "states", 3, _MESSAGE, _REP, type_name=_name("ObjectState"))
 
     dynamic = fdp.message_type.add(name="DynamicMapState")
-    _field(dynamic, "lane_states", 1, _MESSAGE, _REP, type_name=_name("TrafficSignalLaneState"))
+    add_field(dynamic, "lane_states", 1, _MESSAGE, _REP, type_name=_name("TrafficSignalLaneState"))
 
     required = fdp.message_type.add(name="RequiredPrediction")
     _enum(required, "DifficultyLevel", DIFFICULTY_LEVELS)
-    _field(required, "track_index", 1, _INT32)
-    _field(required, "difficulty", 2, _ENUM, type_name=_name("RequiredPrediction.DifficultyLevel"))
+    add_field(required, "track_index", 1, _INT32)
+    add_field(
+        required, "difficulty", 2, _ENUM, type_name=_name("RequiredPrediction.DifficultyLevel")
+    )
 
     scenario = fdp.message_type.add(name="Scenario")
     scenario.reserved_range.add(start=9, end=10)
-    _field(scenario, "scenario_id", 5, _STRING)
-    _field(scenario, "timestamps_seconds", 1, _DOUBLE, _REP)
-    _field(scenario, "current_time_index", 10, _INT32)
-    _field(scenario, "tracks", 2, _MESSAGE, _REP, type_name=_name("Track"))
-    _field(scenario, "dynamic_map_states", 7, _MESSAGE, _REP, type_name=_name("DynamicMapState"))
-    _field(scenario, "map_features", 8, _MESSAGE, _REP, type_name=_name("MapFeature"))
-    _field(scenario, "sdc_track_index", 6, _INT32)
-    _field(scenario, "objects_of_interest", 4, _INT32, _REP)
-    _field(scenario, "tracks_to_predict", 11, _MESSAGE, _REP, type_name=_name("RequiredPrediction"))
+    add_field(scenario, "scenario_id", 5, _STRING)
+    add_field(scenario, "timestamps_seconds", 1, _DOUBLE, _REP)
+    add_field(scenario, "current_time_index", 10, _INT32)
+    add_field(scenario, "tracks", 2, _MESSAGE, _REP, type_name=_name("Track"))
+    add_field(scenario, "dynamic_map_states", 7, _MESSAGE, _REP, type_name=_name("DynamicMapState"))
+    add_field(scenario, "map_features", 8, _MESSAGE, _REP, type_name=_name("MapFeature"))
+    add_field(scenario, "sdc_track_index", 6, _INT32)
+    add_field(scenario, "objects_of_interest", 4, _INT32, _REP)
+    add_field(
+        scenario, "tracks_to_predict", 11, _MESSAGE, _REP, type_name=_name("RequiredPrediction")
+    )
     return fdp
-
-
-def _message_class(descriptor):  # type: ignore[no-untyped-def]
-    get = getattr(message_factory, "GetMessageClass", None)
-    if get is not None:  # protobuf >= 4.21
-        return get(descriptor)
-    return message_factory.MessageFactory(descriptor.file.pool).GetPrototype(descriptor)
 
 
 POOL = descriptor_pool.DescriptorPool()
@@ -229,7 +208,7 @@ FILE_DESCRIPTOR = POOL.Add(_file_descriptor())
 
 
 def _cls(name: str):  # type: ignore[no-untyped-def]
-    return _message_class(POOL.FindMessageTypeByName(f"{PACKAGE}.{name}"))
+    return message_class(POOL.FindMessageTypeByName(f"{PACKAGE}.{name}"))
 
 
 MapPoint = _cls("MapPoint")
