@@ -10,7 +10,7 @@ from the seed.
 from __future__ import annotations
 
 import os
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 
 import numpy as np
 
@@ -86,13 +86,27 @@ def write_shard(
     Deterministic in ``seed``; scenario ids are unique within the shard (or taken
     from ``scenario_ids``). ``options`` go to :func:`make_features`.
     """
+    return write_synthetic_shard(path, n_scenarios, seed, make_example, scenario_ids, options)
+
+
+def write_synthetic_shard(
+    path: str | os.PathLike[str],
+    n_scenarios: int,
+    seed: int | np.random.SeedSequence,
+    make_record: Callable[..., bytes],
+    scenario_ids: Iterable[str] | None,
+    options: Mapping[str, object],
+) -> str:
+    """Write ``n_scenarios`` records made by ``make_record(rng, scenario_id=..., **options)``
+    from one random stream seeded by ``seed``: the shard writer of both record formats,
+    so that a tf.Example and a Scenario shard of the same arguments hold the same scenes."""
     rng = np.random.default_rng(seed)
     ids = list(scenario_ids) if scenario_ids is not None else _unique_ids(rng, n_scenarios)
     if len(ids) != n_scenarios:
         raise ValueError(f"{len(ids)} scenario ids for {n_scenarios} scenarios")
     with TFRecordWriter(path) as writer:
         for sid in ids:
-            writer.write(make_example(rng, scenario_id=sid, **options))
+            writer.write(make_record(rng, scenario_id=sid, **options))
     return os.fspath(path)
 
 

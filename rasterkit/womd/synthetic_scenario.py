@@ -34,8 +34,7 @@ import numpy as np
 
 from rasterkit.womd.features import SEGMENTS
 from rasterkit.womd.scenario_pb import MapFeature, Scenario
-from rasterkit.womd.synthetic import make_features
-from rasterkit.womd.tfrecord import TFRecordWriter
+from rasterkit.womd.synthetic import make_features, write_synthetic_shard
 
 __all__ = ["converted_features", "encode_scenario", "make_scenario", "write_scenario_shard"]
 
@@ -233,23 +232,4 @@ def write_scenario_shard(
     writes with the same arguments (same random stream), encoded as Scenarios.
     ``options`` go to :func:`~rasterkit.womd.synthetic.make_features`.
     """
-    rng = np.random.default_rng(seed)
-    ids = list(scenario_ids) if scenario_ids is not None else _unique_ids(rng, n_scenarios)
-    if len(ids) != n_scenarios:
-        raise ValueError(f"{len(ids)} scenario ids for {n_scenarios} scenarios")
-    with TFRecordWriter(path) as writer:
-        for sid in ids:
-            writer.write(make_scenario(rng, scenario_id=sid, **options))
-    return os.fspath(path)
-
-
-def _unique_ids(rng: np.random.Generator, n: int) -> list[str]:
-    """Scenario ids as :func:`~rasterkit.womd.synthetic.write_shard` draws them."""
-    taken: set[str] = set()
-    out: list[str] = []
-    while len(out) < n:
-        sid = rng.bytes(8).hex()
-        if sid not in taken:
-            taken.add(sid)
-            out.append(sid)
-    return out
+    return write_synthetic_shard(path, n_scenarios, seed, make_scenario, scenario_ids, options)
