@@ -32,6 +32,7 @@ import contextlib
 import multiprocessing as mp
 import multiprocessing.connection as mp_connection
 import multiprocessing.forkserver as mp_forkserver
+import multiprocessing.resource_tracker as mp_resource_tracker
 import os
 import signal
 import sys
@@ -338,12 +339,15 @@ def _forkserver_lifeline() -> None:
     """In the forkserver started by :func:`_start_forkserver` (which imports this module
     first): ignore SIGINT, and die with the coordinator if asked, even while preloading.
 
-    The workers it forks inherit the ignored SIGINT from their first instruction."""
+    The server starts with SIGINT blocked (see :func:`_start_forkserver`): it is ignored
+    here before it is unblocked, so a Ctrl-C that came meanwhile is dropped, and the
+    workers the server forks inherit the ignored SIGINT from their first instruction."""
     parent, _, die = os.environ.get(_FORKSERVER_ENV, "").partition(":")
     if not parent or parent != str(os.getppid()):
         return
     del os.environ[_FORKSERVER_ENV]
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
     if die == "1" and set_parent_death_signal(signal.SIGKILL) and os.getppid() != int(parent):
         os._exit(1)
 
@@ -356,23 +360,26 @@ def _start_forkserver(preload: list[str]) -> Any:
     and every worker it forks ignore SIGINT and, when started from the main thread, die
     with this process (the death signal follows the thread that spawned the server).
 
-    In the main thread SIGINT is ignored while the server is spawned: an ignored signal
-    stays ignored across exec, so the server ignores it from its first instruction
-    (otherwise Ctrl-C in its first tenth of a second prints its traceback); a Ctrl-C in
-    those few milliseconds is lost. The server learns this process's id by an
-    environment variable, set only meanwhile; :func:`_forkserver_lifeline` acts on it.
+    SIGINT is blocked in this thread while the server is spawned: the server inherits
+    the blocked signal across exec, so a Ctrl-C in its first tenth of a second (before
+    :func:`_forkserver_lifeline` ignores it) cannot print its traceback; here a Ctrl-C
+    meanwhile stays pending and reaches this process's handler once unblocked. (The
+    resource tracker is started first: its own start unblocks SIGINT.) The server learns
+    this process's id by an environment variable, set only meanwhile;
+    :func:`_forkserver_lifeline` acts on it.
     """
     ctx = mp.get_context("forkserver")
     ctx.set_forkserver_preload([__name__, *preload])
     main = threading.current_thread() is threading.main_thread()
+    mp_resource_tracker.ensure_running()
     os.environ[_FORKSERVER_ENV] = f"{os.getpid()}:{int(main)}"
-    previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
+    blocked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
     try:
         mp_forkserver.ensure_running()
     finally:
         os.environ.pop(_FORKSERVER_ENV, None)
-        if main:
-            signal.signal(signal.SIGINT, previous if previous is not None else signal.SIG_DFL)
+        if signal.SIGINT not in blocked:
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
     return ctx
 
 

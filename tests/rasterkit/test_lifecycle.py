@@ -298,23 +298,14 @@ def _at(moment: str, out: Path, proc: subprocess.Popen) -> None:
         time.sleep(float(moment))
 
 
-#: Known gap (open): a SIGINT in the moment after the store is created, while the workers
-#: start, is sometimes lost: the run then converts every shard and exits 0 (seen in about
-#: half of the tries on a loaded 2-core machine). Not strict, so that a fix shows as XPASS.
-LOST_EARLY_SIGINT = pytest.mark.xfail(
-    reason="a SIGINT while the workers start can be lost (open, see the session notes)",
-    strict=False,
-)
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize(
     "moment, group",
     [
         ("0.2", False),
         ("1.0", False),
-        pytest.param("workers starting", False, marks=LOST_EARLY_SIGINT),
-        pytest.param("workers starting", True, marks=LOST_EARLY_SIGINT),
+        ("workers starting", False),
+        ("workers starting", True),
         ("mid-run", False),
         ("mid-run", True),
     ],
@@ -342,6 +333,59 @@ def test_sigint_at_any_moment_stops_cleanly_and_resumes(moment, group, shards, c
     summary = convert(shards, str(out), _options(), resume=True)
     assert summary.shards_resumed == len(committed)
     _assert_same_store(clean, out)
+
+
+_FORKSERVER_UNDER_CTRL_C = """
+import os, signal, time
+from pathlib import Path
+import rasterkit.executors as ex
+
+seen = []
+signal.signal(signal.SIGINT, lambda *_: seen.append("SIGINT"))
+spawn = ex.mp_forkserver.ensure_running
+
+def spawn_under_ctrl_c():
+    os.kill(os.getpid(), signal.SIGINT)
+    print("while spawning:", seen)
+    spawn()
+
+ex.mp_forkserver.ensure_running = spawn_under_ctrl_c
+ex._start_forkserver([])
+time.sleep(0.05)
+print("afterwards:", seen)
+print("blocked here:", signal.SIGINT in signal.pthread_sigmask(signal.SIG_BLOCK, set()))
+bit = 1 << (signal.SIGINT - 1)
+status = Path(f"/proc/{ex.mp_forkserver._forkserver._forkserver_pid}/status")
+for _ in range(6000):  # the server ignores SIGINT once it has imported rasterkit
+    fields = dict(line.split(":\\t", 1) for line in status.read_text().splitlines())
+    if int(fields["SigIgn"], 16) & bit and not int(fields["SigBlk"], 16) & bit:
+        break
+    time.sleep(0.01)
+print("server ignores:", bool(int(fields["SigIgn"], 16) & bit))
+print("server blocks:", bool(int(fields["SigBlk"], 16) & bit))
+"""
+
+
+@linux_only
+def test_sigint_while_the_forkserver_starts_reaches_the_handler_afterwards():
+    """A Ctrl-C in the moment the forkserver is spawned is not lost (it stays pending and
+    reaches the coordinator's handler once the server is spawned), and the server, which
+    inherits it blocked, ends up ignoring SIGINT with nothing blocked."""
+    run = subprocess.run(
+        [sys.executable, "-c", _FORKSERVER_UNDER_CTRL_C],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.splitlines() == [
+        "while spawning: []",
+        "afterwards: ['SIGINT']",
+        "blocked here: False",
+        "server ignores: True",
+        "server blocks: False",
+    ]
 
 
 @pytest.mark.parametrize("when", ["after a shard", "before finalize", "during finalize"])
