@@ -11,11 +11,13 @@ message names the first.
   blocks the next run, which takes it over (with a warning naming the dead run). The
   holder removes the file when it is done.
 * Elsewhere (object stores, ``memory://``, local file systems without ``flock``) the
-  file is created only if absent (``O_EXCL`` locally; on object stores "absent, then
-  written, then read back", which is not atomic: two runs started at the same moment
-  may both go ahead). Its holder rewrites it every :data:`HEARTBEAT_SECONDS`. A lock is
-  stale, and taken over, if its holder is a dead process on this host or if it was not
-  refreshed for :data:`STALE_SECONDS` (a run on another host that died).
+  file is created only if absent (``O_EXCL`` locally; on object stores an exclusive
+  create, ``mode="xb"``, which is atomic where the file system makes it a conditional
+  write, as s3fs, gcsfs and adlfs do; "absent, then written" on one that cannot, where
+  two runs started at the same moment may both go ahead; read back either way). Its
+  holder rewrites it every :data:`HEARTBEAT_SECONDS`. A lock is stale, and taken over,
+  if its holder is a dead process on this host or if it was not refreshed for
+  :data:`STALE_SECONDS` (a run on another host that died).
 
 For a store at the root of a bucket, where there is no "beside", the lock is the key
 ``.rasterkit.lock`` inside the store.
@@ -320,10 +322,21 @@ class StoreLock:
         return None
 
     def _create_remote(self, data: bytes) -> bool:
+        """Create the lock file on an fsspec file system unless it exists. Atomic where
+        the file system creates exclusively (``mode="xb"``: memory, and conditional writes
+        on s3fs, gcsfs, adlfs); elsewhere "absent, then written". Either way it is read
+        back: a run whose token is not there lost a race (or an exclusive create that
+        was not one)."""
         fs = self._loc.fs
         if fs.exists(self.path):
             return False
-        fs.pipe_file(self.path, data)
+        try:
+            with fs.open(self.path, "xb") as f:
+                f.write(data)
+        except FileExistsError:
+            return False
+        except (NotImplementedError, ValueError, TypeError):  # no exclusive create here
+            fs.pipe_file(self.path, data)
         back = LockInfo.parse(fs.cat_file(self.path))
         if back is None or back.token != self.info.token:  # another run wrote it meanwhile
             raise StoreLockedError(self.store, back, self.path, kernel=False)

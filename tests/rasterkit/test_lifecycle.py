@@ -264,6 +264,50 @@ def test_lock_without_flock_uses_the_pid_and_the_heartbeat(where, tmp_path, monk
         loc.fs.rm(path)
 
 
+@pytest.mark.parametrize("exclusive", [True, False])
+def test_object_store_lock_race_is_lost_by_the_second(exclusive, monkeypatch):
+    """Two runs that both found no lock (started at the same moment): with an exclusive
+    create the second is refused by the file system itself; without one (a file system
+    that cannot), the read-back still refuses the run whose lock was overwritten."""
+    import fsspec.implementations.memory as fs_memory
+
+    store = f"memory://lock-race-{uuid.uuid4().hex}/s.zarr"
+    fs = Location(store).fs
+    real_exists = type(fs).exists
+
+    def exists(self, path, **kw):  # the lock's own check finds nothing; the fs knows
+        if sys._getframe(1).f_globals["__name__"] == rk_lock.__name__:
+            return False
+        return real_exists(self, path, **kw)
+
+    monkeypatch.setattr(type(fs), "exists", exists)
+    if exclusive:
+        with StoreLock(store, command="first") as first:
+            with pytest.raises(StoreLockedError, match="first"):
+                StoreLock(store, command="second").acquire()
+            assert read_lock(store).token == first.info.token
+        return
+
+    real_open = fs_memory.MemoryFileSystem._open
+
+    def no_exclusive_create(self, path, mode="rb", **kw):
+        if mode == "xb":
+            raise NotImplementedError("File mode not supported")
+        return real_open(self, path, mode, **kw)
+
+    monkeypatch.setattr(fs_memory.MemoryFileSystem, "_open", no_exclusive_create)
+    pipe = fs_memory.MemoryFileSystem.pipe_file
+    first_info = rk_lock.LockInfo.current("first")
+
+    def overtaken_pipe(self, path, value, **kw):  # the first run writes right after us
+        pipe(self, path, value, **kw)
+        pipe(self, path, first_info.to_bytes(), **kw)
+
+    monkeypatch.setattr(fs_memory.MemoryFileSystem, "pipe_file", overtaken_pipe)
+    with pytest.raises(StoreLockedError, match="first"):
+        StoreLock(store, command="second").acquire()
+
+
 @pytest.mark.slow
 def test_second_conversion_into_a_running_ones_output_is_refused(shards, clean, tmp_path):
     out = tmp_path / "busy.zarr"
