@@ -171,11 +171,12 @@ def convert(
     detected on its first record, or given by --input-format): files, globs,
     directories or fsspec URLs (gs://, s3://, ...). One input shard is one unit of
     work; each becomes visible in the store only once complete, so an interrupted
-    run continues with --resume.
+    run continues with --resume. Ctrl-C or SIGTERM stops the run cleanly (exit code
+    130 or 143): running shards remove what they wrote, committed ones stay.
     """
     from rasterkit.convert import ConversionInterrupted, default_workers
     from rasterkit.convert import convert as run_convert
-    from rasterkit.executors import stop_on_sigint
+    from rasterkit.executors import stop_on_signals
     from rasterkit.womd import resolve_inputs
 
     if overwrite and resume:
@@ -184,9 +185,10 @@ def convert(
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     stop = StopRequest()
     interrupted: int | None = None  # parts committed, once interrupted
+    signum = signal.SIGINT  # the signal that interrupted
     with contextlib.ExitStack() as stack:
         try:
-            stack.enter_context(stop_on_sigint(stop))  # Ctrl-C: stop cleanly
+            stack.enter_context(stop_on_signals(stop))  # Ctrl-C: stop cleanly
             for signum in _STARTUP_SIGINTS:  # Ctrl-C while the program started
                 stop.set(signum)
             convert_options = ConvertOptions(spec=_spec(preset, layers, params), **options)
@@ -213,6 +215,7 @@ def convert(
             )
         except ConversionInterrupted as exc:
             interrupted = exc.committed
+            signum = exc.signum or signal.SIGINT
         except KeyboardInterrupt:  # before or after the conversion proper
             interrupted = _committed_parts(output)
         except StoreExistsError as exc:
@@ -225,8 +228,13 @@ def convert(
         except OSError as exc:  # e.g. the output is not writable, or its credentials fail
             raise click.ClickException(_os_error_message(exc, output)) from None
     if interrupted is not None:
-        click.echo(f"interrupted; {interrupted} parts committed, resume with --resume", err=True)
-        raise click.exceptions.Exit(130)
+        how = (
+            "interrupted"
+            if signum == signal.SIGINT
+            else f"stopped by {signal.Signals(signum).name}"
+        )
+        click.echo(f"{how}; {interrupted} parts committed, resume with --resume", err=True)
+        raise click.exceptions.Exit(128 + signum)
     if not quiet:
         _print_summary(summary)
 

@@ -53,7 +53,7 @@ from rasterkit.executors import (
     StopRequest,
     check_coordinator,
     local_executor,
-    stop_on_sigint,
+    stop_on_signals,
 )
 from rasterkit.options import DeclaredOption, declared_options, option
 from rasterkit.presets import RasterSpec
@@ -425,7 +425,7 @@ class ConvertSummary:
 
 
 class ConversionInterrupted(KeyboardInterrupt):
-    """A conversion stopped early on request (``stop``; Ctrl-C by default).
+    """A conversion stopped early on request (``stop``; Ctrl-C or SIGTERM by default).
 
     The parts committed before the stop stay (``committed`` of ``shards``), tasks that
     were running removed what they had written, and nothing else was written; rerun
@@ -467,7 +467,7 @@ def convert(
     (:class:`~rasterkit.store.lock.StoreLock`, naming this run by ``command``,
     default ``sys.argv``) before anything is deleted or written, and a second
     conversion raises :class:`~rasterkit.store.lock.StoreLockedError`. ``stop`` ends
-    the run early (by default Ctrl-C does, while this runs in the main thread): no new
+    the run early (by default Ctrl-C or SIGTERM does, while this runs in the main thread): no new
     shard starts, running shards are stopped without committing, and
     :class:`ConversionInterrupted` is raised. An OS error on the output (disk full,
     read-only, permission denied) stops the run the same way and is raised itself.
@@ -475,7 +475,7 @@ def convert(
     sources = resolve_inputs(list(inputs))
     with contextlib.ExitStack() as stack:
         if stop is None:
-            stop = stack.enter_context(stop_on_sigint())
+            stop = stack.enter_context(stop_on_signals())
         _stop_point(stop, output, len(sources))
         stack.enter_context(StoreLock(output, command=command))
         writer = _open_output(output, sources, options, overwrite=overwrite, resume=resume)

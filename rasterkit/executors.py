@@ -9,12 +9,12 @@ where tasks run, so a cluster executor (Dask) slots in beside the local ones.
 
 Stopping early and lifetimes (docs/user-guide.md, "Interruptions and resume"):
 
-* ``stop``, a :class:`StopRequest` (set on Ctrl-C while :func:`stop_on_sigint` is
-  active), asks a run to end early: no task starts any more, and a running task is
-  stopped at its next ``report`` call, which raises :class:`TaskStopped` inside it (the
-  conversion's part writer then removes what the task wrote). Tasks that finish in the
-  meantime are still yielded; stopped ones are not. A second request ends the running
-  tasks at once.
+* ``stop``, a :class:`StopRequest` (set on Ctrl-C or SIGTERM while
+  :func:`stop_on_signals` is active), asks a run to end early: no task starts any more,
+  and a running task is stopped at its next ``report`` call, which raises
+  :class:`TaskStopped` inside it (the conversion's part writer then removes what the
+  task wrote). Tasks that finish in the meantime are still yielded; stopped ones are
+  not. A second request ends the running tasks at once.
 * Local worker processes never outlive their coordinator (the process running the
   executor). Each holds the read end of a pipe (the *lifeline*) whose write end only
   the coordinator has: a thread in the worker exits the process at its EOF. On Linux the
@@ -22,8 +22,8 @@ Stopping early and lifetimes (docs/user-guide.md, "Interruptions and resume"):
   forkserver, exits, which it does at once when the coordinator dies (and which itself
   has the same death signal). A task calls :func:`check_coordinator` right before it
   commits, so a worker whose coordinator is gone does not commit.
-* Workers ignore SIGINT: Ctrl-C reaches the whole process group, and the coordinator
-  decides what happens.
+* Workers ignore SIGINT and SIGTERM (:data:`STOP_SIGNALS`): Ctrl-C reaches the whole
+  process group, as a scheduler's SIGTERM may, and the coordinator decides what happens.
 """
 
 from __future__ import annotations
@@ -59,6 +59,9 @@ MAX_STARTUP_DEATHS = 3
 _STOP = "stop"  # coordinator -> a busy worker: stop at the next report
 _PR_SET_PDEATHSIG = 1  # linux/prctl.h
 _FORKSERVER_ENV = "RASTERKIT_FORKSERVER_PARENT"
+#: The signals that stop a run cleanly: Ctrl-C, and what ``kill`` and schedulers
+#: (Slurm, Kubernetes, torchrun) send.
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
 class TaskStopped(BaseException):
@@ -76,7 +79,7 @@ class WorkerDied(RuntimeError):
 
 
 class StopRequest:
-    """Asks a running conversion to stop early; set by :func:`stop_on_sigint` or a caller.
+    """Asks a running conversion to stop early; set by :func:`stop_on_signals` or a caller.
 
     ``requests`` counts the requests (a second one is :attr:`urgent`); ``signum`` is the
     signal of the first one, if a signal made it.
@@ -105,13 +108,14 @@ class StopRequest:
 
 
 @contextlib.contextmanager
-def stop_on_sigint(stop: StopRequest | None = None) -> Iterator[StopRequest]:
-    """While active, SIGINT (Ctrl-C) sets ``stop`` (a new one by default) instead of
-    raising ``KeyboardInterrupt``, so that the conversion stops at a point of its choosing
-    and nothing is left half-written. The previous handler comes back on exit.
+def stop_on_signals(stop: StopRequest | None = None) -> Iterator[StopRequest]:
+    """While active, SIGINT (Ctrl-C) and SIGTERM set ``stop`` (a new one by default)
+    instead of raising ``KeyboardInterrupt`` or ending the process, so that the conversion
+    stops at a point of its choosing and nothing is left half-written. The previous
+    handlers come back on exit.
 
     Signal handlers belong to the main thread; in any other thread ``stop`` is yielded
-    and SIGINT keeps its handler.
+    and the signals keep their handlers.
     """
     stop = stop if stop is not None else StopRequest()
     if threading.current_thread() is not threading.main_thread():
@@ -121,11 +125,12 @@ def stop_on_sigint(stop: StopRequest | None = None) -> Iterator[StopRequest]:
     def handler(signum: int, frame: Any) -> None:
         stop.set(signum)
 
-    previous = signal.signal(signal.SIGINT, handler)
+    previous = {signum: signal.signal(signum, handler) for signum in STOP_SIGNALS}
     try:
         yield stop
     finally:
-        signal.signal(signal.SIGINT, previous if previous is not None else signal.SIG_DFL)
+        for signum, old in previous.items():
+            signal.signal(signum, old if old is not None else signal.SIG_DFL)
 
 
 class Executor(ABC):
@@ -306,9 +311,15 @@ def _run_in_worker(fn: TaskFn, task: Any, reporter: _PipeReporter) -> tuple[str,
         return "error", exc
 
 
+def _ignore_stop_signals() -> None:
+    """Ignore :data:`STOP_SIGNALS` here: the coordinator decides when this process stops."""
+    for signum in STOP_SIGNALS:
+        signal.signal(signum, signal.SIG_IGN)
+
+
 def _worker_main(conn: Any, lifeline: Any) -> None:
     """A local worker process: run the tasks the coordinator sends until it says stop."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C: the coordinator decides
+    _ignore_stop_signals()
     _hold_lifeline(lifeline)
     while True:
         try:
@@ -337,17 +348,18 @@ def _worker_main(conn: Any, lifeline: Any) -> None:
 
 def _forkserver_lifeline() -> None:
     """In the forkserver started by :func:`_start_forkserver` (which imports this module
-    first): ignore SIGINT, and die with the coordinator if asked, even while preloading.
+    first): ignore the stop signals, and die with the coordinator if asked, even while
+    preloading.
 
-    The server starts with SIGINT blocked (see :func:`_start_forkserver`): it is ignored
-    here before it is unblocked, so a Ctrl-C that came meanwhile is dropped, and the
-    workers the server forks inherit the ignored SIGINT from their first instruction."""
+    The server starts with them blocked (see :func:`_start_forkserver`): they are
+    ignored here before they are unblocked, so a Ctrl-C that came meanwhile is dropped,
+    and the workers the server forks ignore them from their first instruction."""
     parent, _, die = os.environ.get(_FORKSERVER_ENV, "").partition(":")
     if not parent or parent != str(os.getppid()):
         return
     del os.environ[_FORKSERVER_ENV]
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+    _ignore_stop_signals()
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
     if die == "1" and set_parent_death_signal(signal.SIGKILL) and os.getppid() != int(parent):
         os._exit(1)
 
@@ -357,14 +369,15 @@ _forkserver_lifeline()
 
 def _start_forkserver(preload: list[str]) -> Any:
     """The forkserver context, its server started (unless running already) such that it
-    and every worker it forks ignore SIGINT and, when started from the main thread, die
-    with this process (the death signal follows the thread that spawned the server).
+    and every worker it forks ignore the stop signals and, when started from the main
+    thread, die with this process (the death signal follows the thread that spawned the
+    server).
 
-    SIGINT is blocked in this thread while the server is spawned: the server inherits
-    the blocked signal across exec, so a Ctrl-C in its first tenth of a second (before
-    :func:`_forkserver_lifeline` ignores it) cannot print its traceback; here a Ctrl-C
+    The stop signals are blocked in this thread while the server is spawned: the server
+    inherits them blocked across exec, so a Ctrl-C in its first tenth of a second (before
+    :func:`_forkserver_lifeline` ignores it) cannot print its traceback; here a signal
     meanwhile stays pending and reaches this process's handler once unblocked. (The
-    resource tracker is started first: its own start unblocks SIGINT.) The server learns
+    resource tracker is started first: its own start unblocks SIGINT and SIGTERM.) The server learns
     this process's id by an environment variable, set only meanwhile;
     :func:`_forkserver_lifeline` acts on it.
     """
@@ -373,13 +386,12 @@ def _start_forkserver(preload: list[str]) -> Any:
     main = threading.current_thread() is threading.main_thread()
     mp_resource_tracker.ensure_running()
     os.environ[_FORKSERVER_ENV] = f"{os.getpid()}:{int(main)}"
-    blocked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    blocked = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
     try:
         mp_forkserver.ensure_running()
     finally:
         os.environ.pop(_FORKSERVER_ENV, None)
-        if signal.SIGINT not in blocked:
-            signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, set(STOP_SIGNALS) - blocked)
     return ctx
 
 

@@ -344,33 +344,41 @@ def _at(moment: str, out: Path, proc: subprocess.Popen) -> None:
 
 @pytest.mark.slow
 @pytest.mark.parametrize(
-    "moment, group",
+    "moment, group, signum",
     [
-        ("0.2", False),
-        ("1.0", False),
-        ("workers starting", False),
-        ("workers starting", True),
-        ("mid-run", False),
-        ("mid-run", True),
+        ("0.2", False, signal.SIGINT),
+        ("1.0", False, signal.SIGINT),
+        ("workers starting", False, signal.SIGINT),
+        ("workers starting", True, signal.SIGINT),
+        ("mid-run", False, signal.SIGINT),
+        ("mid-run", True, signal.SIGINT),
+        ("workers starting", True, signal.SIGTERM),
+        ("mid-run", False, signal.SIGTERM),
+        ("mid-run", True, signal.SIGTERM),
     ],
 )
-def test_sigint_at_any_moment_stops_cleanly_and_resumes(moment, group, shards, clean, tmp_path):
-    """SIGINT to the conversion (or to its whole process group, as Ctrl-C does): one line,
-    exit code 130, no traceback from any process, nothing half-written, and a resume
-    gives the uninterrupted store."""
+def test_sigint_or_sigterm_at_any_moment_stops_cleanly_and_resumes(
+    moment, group, signum, shards, clean, tmp_path
+):
+    """SIGINT or SIGTERM to the conversion (or to its whole process group, as Ctrl-C and
+    some schedulers do): one line, exit code 128 + the signal, no traceback from any
+    process, nothing half-written, and a resume gives the uninterrupted store."""
     out = tmp_path / "int.zarr"
     proc = _start([*shards, str(out), "-j", "2", "-q"], start_new_session=group)
     _at(moment, out, proc)
     assert proc.poll() is None, "the run ended before the signal"
     if group:
-        os.killpg(proc.pid, signal.SIGINT)
+        os.killpg(proc.pid, signum)
     else:
-        os.kill(proc.pid, signal.SIGINT)
+        os.kill(proc.pid, signum)
     _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 130, err
+    assert proc.returncode == 128 + signum, err
     assert "Traceback" not in err
     committed = _committed(out)
-    assert err.splitlines() == [INTERRUPTED.format(len(committed))]
+    line = INTERRUPTED.format(len(committed))
+    if signum == signal.SIGTERM:
+        line = line.replace("interrupted", "stopped by SIGTERM")
+    assert err.splitlines() == [line]
     assert _leftovers(out) == [] and not Path(lock_path(str(out))).exists()
     if moment == "mid-run":
         assert 0 < len(committed) < N_SHARDS
@@ -398,15 +406,15 @@ ex._start_forkserver([])
 time.sleep(0.05)
 print("afterwards:", seen)
 print("blocked here:", signal.SIGINT in signal.pthread_sigmask(signal.SIG_BLOCK, set()))
-bit = 1 << (signal.SIGINT - 1)
+bits = (1 << (signal.SIGINT - 1)) | (1 << (signal.SIGTERM - 1))
 status = Path(f"/proc/{ex.mp_forkserver._forkserver._forkserver_pid}/status")
-for _ in range(6000):  # the server ignores SIGINT once it has imported rasterkit
+for _ in range(6000):  # the server ignores them once it has imported rasterkit
     fields = dict(line.split(":\\t", 1) for line in status.read_text().splitlines())
-    if int(fields["SigIgn"], 16) & bit and not int(fields["SigBlk"], 16) & bit:
+    if int(fields["SigIgn"], 16) & bits == bits and not int(fields["SigBlk"], 16) & bits:
         break
     time.sleep(0.01)
-print("server ignores:", bool(int(fields["SigIgn"], 16) & bit))
-print("server blocks:", bool(int(fields["SigBlk"], 16) & bit))
+print("server ignores:", int(fields["SigIgn"], 16) & bits == bits)
+print("server blocks:", bool(int(fields["SigBlk"], 16) & bits))
 """
 
 
@@ -414,7 +422,7 @@ print("server blocks:", bool(int(fields["SigBlk"], 16) & bit))
 def test_sigint_while_the_forkserver_starts_reaches_the_handler_afterwards():
     """A Ctrl-C in the moment the forkserver is spawned is not lost (it stays pending and
     reaches the coordinator's handler once the server is spawned), and the server, which
-    inherits it blocked, ends up ignoring SIGINT with nothing blocked."""
+    inherits it blocked, ends up ignoring SIGINT and SIGTERM with neither blocked."""
     run = subprocess.run(
         [sys.executable, "-c", _FORKSERVER_UNDER_CTRL_C],
         cwd=REPO,
