@@ -19,7 +19,7 @@ from rasterkit.convert import ConvertOptions, ShardError, ShardTask, convert
 from rasterkit.errors import LayerError, StoreError
 from rasterkit.layers import available_layers, build_layer, register_layer
 from rasterkit.presets import get_preset
-from rasterkit.store import open_store
+from rasterkit.store import UnfinalizedStoreWarning, open_store
 from rasterkit.womd import corrupt_shard, write_example_dataset
 from rasterkit_cli.rasterkit import main as cli
 
@@ -143,7 +143,8 @@ def test_kill_minus_nine_then_resume_gives_the_same_store(tmp_path):
     assert first.exists(), "the first part was never committed"
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
-    partial = open_store(str(out))
+    with pytest.warns(UnfinalizedStoreWarning, match="is not finalized"):
+        partial = open_store(str(out))
     assert 0 < len(partial.parts) < 4  # only complete parts are visible
     assert len(partial) > 0
     summary = convert(src, str(out), _options(), resume=True)
@@ -157,7 +158,8 @@ def test_corrupt_shard_fails_with_shard_and_record_and_keeps_others(shards, tmp_
     with pytest.raises(ShardError) as err:
         convert([shards[0], bad], out, _options())
     assert bad in str(err.value) and "record 1" in str(err.value)
-    store = open_store(out)
+    with pytest.warns(UnfinalizedStoreWarning, match="its 1 committed part"):
+        store = open_store(out)  # not finalized: the run failed
     # The good shard is committed, nothing of the bad one.
     assert len(store.parts) == 1 and [s["path"] for s in store.attrs["sources"]] == [shards[0]]
 

@@ -27,7 +27,9 @@ from rasterkit.dask_executor import (
     _ProgressRelay,
 )
 from rasterkit.presets import get_preset
-from rasterkit.store import TMP_PREFIX, open_store
+from rasterkit.store import TMP_PREFIX, UnfinalizedStoreWarning, open_store
+from rasterkit.store.format import committed_parts
+from rasterkit.store.location import Location
 from rasterkit.womd import corrupt_shard, write_example_dataset
 from rasterkit_cli.rasterkit import main as cli
 
@@ -99,7 +101,7 @@ def _assert_same_store(a_path, b_path) -> None:
 
 def _leftovers(store: Path) -> list[str]:
     """Temporary or uncommitted parts under ``store``/parts."""
-    committed = set(open_store(str(store)).parts)
+    committed = {p.name for p in committed_parts(Location(str(store)))}
     return [n for n in os.listdir(store / "parts") if n != "zarr.json" and n not in committed]
 
 
@@ -246,7 +248,8 @@ def test_transient_error_retried_input_error_reported(shards, cluster, tmp_path,
     with pytest.raises(ShardError) as err:
         convert([shards[0], bad], str(out), _options(), executor=executor)
     assert bad in str(err.value) and "record 1" in str(err.value)
-    store = open_store(str(out))  # the good shard is committed, nothing of the bad one
+    with pytest.warns(UnfinalizedStoreWarning, match="its 1 committed part"):
+        store = open_store(str(out))  # the good shard is committed, nothing of the bad one
     assert len(store.parts) == 1
     assert [s["path"] for s in store.attrs["sources"]] == [shards[0]]
     assert _leftovers(out) == []
