@@ -98,14 +98,16 @@ the scene model (nor are tf.Example timestamps).
 
 Decoding is a compiled walk of the wire format, and the per-scene loops (slot order,
 states of the slot tracks, roadgraph sampling and grouping, signal slots) are
-compiled too (:mod:`rasterkit.womd._scenario_wire`, numba, compiled on first use and
-cached on disk): protobuf's ``Scenario.FromString`` alone costs about three times
-the whole tf.Example path, numpy per field as much again. Records the walker
-cannot read (malformed bytes, deprecated groups) go to protobuf, which decides.
+compiled too (:mod:`rasterkit.womd._scenario_wire` and
+:mod:`rasterkit.womd._scenario_map`, numba, compiled on first use and cached on
+disk): protobuf's ``Scenario.FromString`` alone costs about three times the whole
+tf.Example path, numpy per field as much again. Records the walker cannot read
+(malformed bytes, deprecated groups) go to protobuf, which decides.
 """
 
 from __future__ import annotations
 
+import importlib
 import math
 import threading
 from dataclasses import dataclass
@@ -222,19 +224,30 @@ def conversion_for(version: str | None) -> ScenarioConversion:
 
 # --------------------------------------------------------------------------- decoding
 
-_WIRE: ModuleType | None = None
+_COMPILED: dict[str, ModuleType] = {}
 _LOCK = threading.Lock()
 
 
-def _wire() -> ModuleType:
-    global _WIRE
-    if _WIRE is None:
+def _compiled(name: str) -> ModuleType:
+    """The compiled module ``rasterkit.womd.<name>``, imported on first use (numba's
+    import is slow, and tf.Example conversions never need it)."""
+    module = _COMPILED.get(name)
+    if module is None:
         with _LOCK:
-            if _WIRE is None:
-                from rasterkit.womd import _scenario_wire
+            module = _COMPILED.get(name)
+            if module is None:
+                module = _COMPILED[name] = importlib.import_module(f"rasterkit.womd.{name}")
+    return module
 
-                _WIRE = _scenario_wire
-    return _WIRE
+
+def _wire() -> ModuleType:
+    """The wire-format decoder and the agent slot loops."""
+    return _compiled("_scenario_wire")
+
+
+def _map_loops() -> ModuleType:
+    """The roadgraph and traffic-light loops."""
+    return _compiled("_scenario_map")
 
 
 def warm_up() -> None:
@@ -538,7 +551,7 @@ def _traffic_lights(
     xy = np.full((N_STEPS, n_slots, 2), -1.0, np.float32)
     if d.lints.shape[0]:
         stop = d.lbits.view(np.float64)
-        bad = _wire().fill_traffic_lights(d.dms, d.lints, stop, state, lane, valid, xy)
+        bad = _map_loops().fill_traffic_lights(d.dms, d.lints, stop, state, lane, valid, xy)
         if bad >= 0:
             step, slot, c = bad // 1000, bad % 1000 // 10, bad % 10
             field = f"dynamic_map_states[{step}].lane_states[{slot}].stop_point." + "xy"[c]
@@ -597,7 +610,7 @@ def _roadgraph(
         spacing = conv.source_polyline_spacing
     else:
         spacing = conv.polyline_sample_spacing
-    xy, n_samples, bad = _wire().sample_roadgraph(
+    xy, n_samples, bad = _map_loops().sample_roadgraph(
         points, first, feats[order, 4] - first, polygon, conv.source_polyline_spacing,
         spacing, conv.polygon_sample_spacing, conv.max_roadgraph_samples,
     )  # fmt: skip
@@ -605,7 +618,7 @@ def _roadgraph(
         _raise_bad_point(d, int(order[bad]), source, index)
     if xy.shape[0] == 0:
         return Roadgraph.empty()
-    xy, offsets, ids, types = _wire().group_roadgraph(xy, n_samples, feats, order)
+    xy, offsets, ids, types = _map_loops().group_roadgraph(xy, n_samples, feats, order)
     return Roadgraph(xy=xy, offsets=offsets, ids=ids, types=types)
 
 
