@@ -577,16 +577,20 @@ def test_os_errors_on_the_output_are_named_in_words(tmp_path):
 
 
 @pytest.mark.slow
-def test_sigint_during_a_dask_run_stops_cleanly(shards, clean, tmp_path):
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_sigint_or_sigterm_during_a_dask_run_stops_cleanly(signum, shards, clean, tmp_path):
     pytest.importorskip("distributed")
     out = tmp_path / "dask.zarr"
     proc = _start([*shards, str(out), "--scheduler", "local:2", "-q"])
     _at("mid-run", out, proc)
     assert proc.poll() is None, "the run ended before the signal"
-    os.kill(proc.pid, signal.SIGINT)
+    os.kill(proc.pid, signum)
     _, err = proc.communicate(timeout=180)
-    assert proc.returncode == 130, err
-    assert err.splitlines() == [INTERRUPTED.format(len(_committed(out)))]
+    assert proc.returncode == 128 + signum, err
+    line = INTERRUPTED.format(len(_committed(out)))
+    if signum == signal.SIGTERM:
+        line = line.replace("interrupted", "stopped by SIGTERM")
+    assert err.splitlines() == [line]
     assert _leftovers(out) == []
     convert(shards, str(out), _options(), resume=True)
     _assert_same_store(clean, out)
