@@ -39,7 +39,7 @@ import os
 import resource
 import time
 from collections import Counter
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from functools import cached_property
 from typing import Any
@@ -47,7 +47,7 @@ from typing import Any
 import fsspec
 import numpy as np
 
-from rasterkit.errors import CorruptRecordError, RasterkitError, RecordError, StoreError
+from rasterkit.errors import CorruptRecordError, RasterkitError, RecordError
 from rasterkit.executors import (
     Executor,
     StopRequest,
@@ -577,8 +577,9 @@ def _stop_point(stop: StopRequest, output: str, shards: int) -> None:
 def _open_output(
     output: str, sources: list[str], options: ConvertOptions, *, overwrite: bool, resume: bool
 ) -> StoreWriter:
-    """Create the store ``output`` (or reopen it with ``resume``, checking that the
-    options are the original run's), recording the spec and the options."""
+    """Create the store ``output`` (or reopen it with ``resume``: the store checks that
+    the spec and the options are the original run's), recording the spec and the
+    options."""
     spec_dict = options.spec.to_dict()
     store_options = {**options.store_options(), "inputs": sources}
     writer = create_store(
@@ -592,8 +593,6 @@ def _open_output(
         shard_samples=options.shard_samples,
         raster_shape=(len(spec_dict["channel_names"]), *options.spec.geometry.image_size[::-1]),
     )
-    if resume:
-        _check_resume_options(writer.attrs.get("options", {}), store_options, output)
     return writer
 
 
@@ -620,15 +619,6 @@ def _describe_failure(task: ShardTask, exc: BaseException) -> str:
     if isinstance(exc, RasterkitError):
         return str(exc)
     return f"{task.source}: {type(exc).__name__}: {exc}"
-
-
-def _check_resume_options(old: Mapping[str, Any], new: Mapping[str, Any], output: str) -> None:
-    diffs = [k for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)]
-    if diffs:
-        raise StoreError(
-            f"{output}: cannot resume with different options ({', '.join(diffs)}); "
-            "use the original inputs and options, or --overwrite"
-        )
 
 
 def default_workers() -> int:

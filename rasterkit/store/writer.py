@@ -218,7 +218,8 @@ def create_store(
         raise StoreError(f"shard_samples must be >= 1, got {shard_samples}")
     exists = loc.exists("zarr.json")
     if exists and resume:
-        return _resume(loc, spec, names, shape, codec, int(shard_samples))
+        new_options = None if options is None else _jsonable(dict(options), "options")
+        return _resume(loc, spec, names, shape, codec, int(shard_samples), new_options)
     if exists and not overwrite:
         raise StoreExistsError(
             f"{loc.url} already exists; pass overwrite=True to replace it or resume=True "
@@ -315,11 +316,13 @@ def _resume(
     shape: list[int],
     codec: dict[str, Any],
     shard_samples: int,
+    options: dict[str, Any] | None,
 ) -> StoreWriter:
-    """Continue the existing store at ``loc``: check it matches, drop stale parts,
-    record committed parts the root attributes missed."""
+    """Continue the existing store at ``loc``: check it matches (before anything is
+    changed: a refused resume leaves the store as it was), drop stale parts, record
+    committed parts the root attributes missed."""
     attrs = read_root_attrs(loc)
-    _check_resume(loc, attrs, spec, names, shape, codec, shard_samples)
+    _check_resume(loc, attrs, spec, names, shape, codec, shard_samples, options)
     for key in _stale_parts(loc):
         loc.remove(key)
     _reconcile_parts(loc, attrs)
@@ -337,7 +340,10 @@ def _check_resume(
     shape: list[int],
     codec: Mapping[str, Any],
     shard_samples: int,
+    options: Mapping[str, Any] | None,
 ) -> None:
+    """Raise :class:`StoreError` unless the store at ``loc`` was written with this
+    spec, layout and (when given) these conversion options."""
     stored = attrs.get("raster")
     if stored != spec:
         keys = sorted(set(stored or {}) | set(spec))
@@ -356,6 +362,14 @@ def _check_resume(
     for what, old, new in checks:
         if old != new:
             raise StoreError(f"cannot resume {loc.url}: {what} {old!r} stored, {new!r} given")
+    if options is not None:
+        old = attrs.get("options") or {}
+        diffs = [k for k in sorted(set(old) | set(options)) if old.get(k) != options.get(k)]
+        if diffs:
+            raise StoreError(
+                f"{loc.url}: cannot resume with different options ({', '.join(diffs)}); "
+                "use the original inputs and options, or --overwrite"
+            )
 
 
 def _reconcile_parts(loc: Location, attrs: dict[str, Any]) -> None:

@@ -110,8 +110,17 @@ def test_existing_store_needs_overwrite_or_matching_resume(shards, tmp_path):
     convert(shards[:1], out, _options(limit=1))
     with pytest.raises(StoreError):
         convert(shards[:1], out, _options(limit=1))
-    with pytest.raises(StoreError, match="selection"):
-        convert(shards[:1], out, _options(limit=1, selection="all"), resume=True)
+    root = Path(out, "zarr.json").read_bytes()
+    refused = [
+        (shards[:1], _options(limit=1, selection="all"), "options \\(selection\\)"),
+        (shards[1:2], _options(limit=1), "options \\(inputs\\)"),
+        (shards[:1], _options(limit=1, spec=get_preset("motioncnn-reference")), "raster spec"),
+    ]
+    for inputs, options, why in refused:
+        with pytest.raises(StoreError, match=why):
+            convert(inputs, out, options, resume=True)
+        # A refused resume leaves the finished store as it was (finalized).
+        assert Path(out, "zarr.json").read_bytes() == root
     s = convert(shards[:1], out, _options(limit=1), resume=True)
     assert s.shards_resumed == 1 and s.shards_done == 0
     s = convert(shards[:1], out, _options(limit=2), overwrite=True)
