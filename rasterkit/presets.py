@@ -16,7 +16,7 @@ from typing import Any
 
 from rasterkit.errors import LayerError
 from rasterkit.frame import Geometry
-from rasterkit.layers.base import Layer, build_layer
+from rasterkit.layers.base import Layer, build_layer, load_layer_class
 from rasterkit.layers.roadmap import ReferenceRoadmapLayer, RoadmapLayer
 from rasterkit.options import option
 
@@ -96,7 +96,8 @@ class RasterSpec:
         """A copy with layers selected/ordered by ``names`` and parameters overridden.
 
         A name already in the spec keeps its preset parameters; ``params`` maps a
-        layer name to parameter overrides.
+        layer to parameter overrides: by its name in the spec, or for a ``module:Class``
+        layer also by the class's ``name`` (``speed`` for ``my_pkg.layers:SpeedLayer``).
         """
         customised = bool(names) or bool(params)
         known = {ls.layer: ls for ls in self.layers}
@@ -104,7 +105,9 @@ class RasterSpec:
         params = dict(params or {})
         out = []
         for ls in chosen:
-            extra = params.pop(ls.layer, None)
+            extra = params.pop(ls.layer, None) or {}
+            if params and ":" in ls.layer:
+                extra = {**params.pop(load_layer_class(ls.layer).name, {}), **extra}
             out.append(LayerSpec(ls.layer, {**ls.params, **extra}) if extra else ls)
         if params:
             raise LayerError(f"parameters given for layers not in the spec: {', '.join(params)}")
@@ -153,11 +156,13 @@ class ParamSyntaxError(ValueError):
 
 def parse_layer_params(values: Sequence[str]) -> dict[str, dict[str, str]]:
     """``["roadmap.stop_sign_radius=2", ...]`` -> ``{"roadmap": {"stop_sign_radius": "2"}}``
-    (values stay strings; the layer converts them). Raises :class:`ParamSyntaxError`."""
+    (values stay strings; the layer converts them). LAYER is a layer's name or its
+    ``module:Class`` path (``my_pkg.layers:SpeedLayer.metres_per_second_at_255=10``).
+    Raises :class:`ParamSyntaxError`."""
     out: dict[str, dict[str, str]] = {}
     for item in values:
         key, sep, value = item.partition("=")
-        layer, dot, name = key.partition(".")
+        layer, dot, name = key.rpartition(".")  # a module:Class layer may hold dots
         if not sep or not dot or not layer or not name:
             raise ParamSyntaxError(f"{item!r}: expected LAYER.PARAM=VALUE")
         out.setdefault(layer, {})[name] = value

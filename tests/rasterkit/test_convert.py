@@ -18,7 +18,7 @@ from click.testing import CliRunner
 from rasterkit.convert import ConvertOptions, ShardError, ShardTask, convert
 from rasterkit.errors import LayerError, StoreError
 from rasterkit.layers import available_layers, build_layer, register_layer
-from rasterkit.presets import get_preset
+from rasterkit.presets import SpecOptions, get_preset
 from rasterkit.store import UnfinalizedStoreWarning, open_store
 from rasterkit.womd import corrupt_shard, write_example_dataset
 from rasterkit_cli.rasterkit import main as cli
@@ -226,6 +226,28 @@ def test_custom_layer_by_module_path(shards, tmp_path):
     v = scene["gt_trajectory"][sample["agent_slot"], 10, 5:7]
     expected = int(np.clip(np.hypot(*v) / 10 * 255, 1, 255))
     assert sample["raster"][0, 112, 56] == expected
+
+
+@pytest.mark.parametrize("key", ["speed", "my_pkg.layers:SpeedLayer"])
+def test_param_of_a_module_path_layer_by_its_name_or_path(key, tmp_path, monkeypatch):
+    """``--param`` reaches a layer given as ``module:Class`` (a dotted module) by the
+    name the layer declares or by the path itself."""
+    pkg = tmp_path / "my_pkg"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    source = Path(__file__).with_name("custom_layers.py").read_text()
+    (pkg / "layers.py").write_text(source)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    spec = SpecOptions(
+        "motioncnn",
+        "roadmap,target_history,other_agents,my_pkg.layers:SpeedLayer",
+        [f"{key}.metres_per_second_at_255=10", "roadmap.stop_sign_radius=2"],
+    ).spec()
+    assert [ls.layer for ls in spec.layers][-1] == "my_pkg.layers:SpeedLayer"
+    assert spec.layers[-1].params == {"metres_per_second_at_255": "10"}
+    assert spec.layers[0].params["stop_sign_radius"] == "2"
+    with pytest.raises(LayerError, match="not in the spec: speedy"):
+        SpecOptions("motioncnn", None, ["speedy.metres_per_second_at_255=10"]).spec()
 
 
 def test_custom_layer_by_entry_point(tmp_path, monkeypatch):
