@@ -476,13 +476,14 @@ def convert(
     with contextlib.ExitStack() as stack:
         if stop is None:
             stop = stack.enter_context(stop_on_signals())
+        executor = executor or local_executor(workers)
+        executor.preflight(stop)  # e.g. the cluster answers: before the output is touched
         _stop_point(stop, output, len(sources))
         stack.enter_context(StoreLock(output, command=command))
         writer = _open_output(output, sources, options, overwrite=overwrite, resume=resume)
         _stop_point(stop, output, len(sources))
         summary = ConvertSummary(store=writer.url, shards=len(sources))
         tasks = _pending_tasks(sources, writer, options, summary)
-        executor = executor or local_executor(workers)
         log.info(
             "converting %d shards (%d already done) on %s",
             len(tasks),

@@ -41,6 +41,7 @@ import importlib
 import os
 import queue as queue_mod
 import re
+import threading
 import time
 import uuid
 from collections import Counter
@@ -61,7 +62,7 @@ from rasterkit.executors import (
     task_guard,
 )
 
-__all__ = ["DaskExecutor", "DaskNotInstalledError"]
+__all__ = ["DaskExecutor", "DaskNotInstalledError", "SchedulerUnreachableError"]
 
 #: Longest wait (s) for a progress event before checking for finished tasks again.
 POLL_SECONDS = 0.1
@@ -146,6 +147,32 @@ class _Attempt:
 
 class WorkerSetupError(RasterkitError):
     """The cluster's workers could not prepare for the run (e.g. rasterkit missing)."""
+
+
+class SchedulerUnreachableError(RasterkitError):
+    """The Dask scheduler of ``--scheduler`` / ``--scheduler-file`` cannot be reached."""
+
+
+def _check_address(address: str) -> None:
+    """Raise ``ValueError`` if ``address`` is not a Dask address (``tcp://HOST:PORT``,
+    ``HOST:PORT``, another scheme Dask knows)."""
+    from distributed.comm.addressing import parse_address, parse_host_port
+
+    try:
+        scheme, location = parse_address(address)
+        if scheme in ("tcp", "tls"):
+            parse_host_port(location)
+    except ValueError as exc:
+        message = f"bad scheduler address {address!r}: {exc} (give tcp://HOST:PORT)"
+        raise ValueError(message) from None
+
+
+def _connect_timeout() -> float:
+    """Dask's connect timeout in seconds (``distributed.comm.timeouts.connect``)."""
+    import dask.config
+    from dask.utils import parse_timedelta
+
+    return float(parse_timedelta(dask.config.get("distributed.comm.timeouts.connect")))
 
 
 def _import_modules(names: tuple[str, ...]) -> None:
@@ -313,6 +340,8 @@ class DaskExecutor(Executor):
                 raise ValueError(f"bad scheduler {scheduler!r}: use local:N, e.g. local:4")
             elif not scheduler:
                 raise ValueError("empty scheduler address")
+            else:
+                _check_address(scheduler)
         given = [x is not None for x in (scheduler, scheduler_file, local_workers)]
         if sum(given) != 1:
             raise ValueError(
@@ -333,6 +362,57 @@ class DaskExecutor(Executor):
     def remote(self) -> bool:
         """Whether workers may run on other machines (a scheduler we did not start)."""
         return self.local_workers is None
+
+    def preflight(self, stop: StopRequest | None = None) -> None:
+        """Check that the scheduler is there before the conversion touches its output:
+        its scheduler file exists (waiting up to Dask's connect timeout for one that
+        is starting) and it answers within that timeout. Raises
+        :class:`SchedulerUnreachableError`; returns as soon as ``stop`` is set (Ctrl-C
+        is not held up by a scheduler that does not answer). A local cluster is
+        started by the run itself: nothing to check."""
+        if self.local_workers is not None:
+            return
+        distributed = _import_distributed()
+        timeout = _connect_timeout()
+        deadline = time.monotonic() + timeout
+        if self.scheduler_file is not None:
+            while not os.path.exists(self.scheduler_file):
+                if stop is not None and stop.is_set():
+                    return
+                if time.monotonic() > deadline:
+                    raise SchedulerUnreachableError(
+                        f"the scheduler file {self.scheduler_file} does not exist (waited "
+                        f"{timeout:g} s): start the scheduler with `dask scheduler "
+                        f"--scheduler-file {self.scheduler_file}`, or give its address "
+                        "with --scheduler"
+                    )
+                time.sleep(POLL_SECONDS)
+        failure: list[BaseException] = []
+
+        def connect() -> None:
+            where = {"scheduler_file": self.scheduler_file, "address": self.scheduler}
+            try:
+                with distributed.Client(
+                    **{k: v for k, v in where.items() if v is not None},
+                    timeout=timeout,
+                    set_as_default=False,
+                ):
+                    pass
+            except Exception as exc:
+                failure.append(exc)
+
+        probe = threading.Thread(target=connect, name="rasterkit-dask-preflight", daemon=True)
+        probe.start()
+        while probe.is_alive():
+            if stop is not None and stop.is_set():
+                return
+            probe.join(POLL_SECONDS)
+        if failure:
+            where = self.scheduler or f"of the scheduler file {self.scheduler_file}"
+            raise SchedulerUnreachableError(
+                f"cannot reach the Dask scheduler {where}: {failure[0]} (is it running, "
+                "and is the address its tcp://HOST:PORT?)"
+            ) from failure[0]
 
     @contextlib.contextmanager
     def _client(self) -> Iterator[Any]:

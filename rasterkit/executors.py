@@ -136,6 +136,12 @@ def stop_on_signals(stop: StopRequest | None = None) -> Iterator[StopRequest]:
 class Executor(ABC):
     """Runs shard tasks and reports their outcomes as they finish."""
 
+    def preflight(self, stop: StopRequest | None = None) -> None:  # noqa: B027 (optional)
+        """Check that tasks can run here at all (e.g. a cluster is reachable), before a
+        conversion locks or writes its output; raise a
+        :class:`~rasterkit.errors.RasterkitError` saying why not. Returns early once
+        ``stop`` is set. Local executors have nothing to check."""
+
     @abstractmethod
     def run(
         self,

@@ -11,6 +11,8 @@ import re
 import signal
 import subprocess
 import sys
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +20,13 @@ import pytest
 from click.testing import CliRunner
 
 import rasterkit.convert as rk_convert
-from rasterkit.convert import ConvertOptions, ShardError, convert, convert_shard
+from rasterkit.convert import (
+    ConversionInterrupted,
+    ConvertOptions,
+    ShardError,
+    convert,
+    convert_shard,
+)
 from rasterkit.dask_executor import (
     DaskExecutor,
     DaskNotInstalledError,
@@ -26,6 +34,7 @@ from rasterkit.dask_executor import (
     _Attempt,
     _ProgressRelay,
 )
+from rasterkit.executors import StopRequest
 from rasterkit.presets import get_preset
 from rasterkit.store import TMP_PREFIX, UnfinalizedStoreWarning, open_store
 from rasterkit.store.format import committed_parts
@@ -311,13 +320,46 @@ def test_addresses_are_checked():
     assert not DaskExecutor("local:1").remote
     assert DaskExecutor("tcp://10.0.0.1:8786").remote
     assert DaskExecutor(scheduler_file="/shared/scheduler.json").remote
-    for bad in ("local:0", "local", "local:x", ""):
+    for bad in ("local:0", "local", "local:x", "", "bogus", "tcp://host"):
         with pytest.raises(ValueError):
             DaskExecutor(bad)
     with pytest.raises(ValueError, match="exactly one"):
         DaskExecutor()
     with pytest.raises(ValueError, match="exactly one"):
         DaskExecutor("tcp://h:1", scheduler_file="s.json")
+
+
+@needs_dask
+def test_an_absent_scheduler_is_one_line_and_leaves_no_output(tmp_path):
+    """A scheduler that does not answer, or a scheduler file that never appears: one
+    line naming it, within Dask's connect timeout, and no store or lock is created."""
+    import dask.config
+
+    out = tmp_path / "x.zarr"
+    runner = CliRunner()
+    cases = [
+        (["--scheduler", "tcp://127.0.0.1:1"], "cannot reach the Dask scheduler tcp://127.0.0.1:1"),
+        (["--scheduler-file", str(tmp_path / "no.json")], "scheduler file " + str(tmp_path)),
+    ]
+    with dask.config.set({"distributed.comm.timeouts.connect": "1s"}):
+        for extra, message in cases:
+            result = runner.invoke(cli, ["convert", "--example", str(out), "-q", *extra])
+            lines = result.output.strip().splitlines()
+            assert result.exit_code == 1 and len(lines) == 1, result.output
+            assert lines[0].startswith("Error: ") and message in lines[0]
+            assert not out.exists() and not Path(f"{out}.lock").exists()
+
+
+@needs_dask
+def test_a_stop_while_waiting_for_the_scheduler_interrupts_at_once(shards, tmp_path):
+    stop = StopRequest()
+    executor = DaskExecutor(scheduler_file=tmp_path / "starting.json")
+    threading.Timer(0.3, stop.set).start()
+    t0 = time.monotonic()
+    with pytest.raises(ConversionInterrupted):
+        convert(shards[:1], str(tmp_path / "x.zarr"), _options(), executor=executor, stop=stop)
+    assert time.monotonic() - t0 < 10  # Dask's connect timeout is 30 s
+    assert not (tmp_path / "x.zarr").exists()
 
 
 def test_missing_dask_says_what_to_install(monkeypatch, tmp_path):
