@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import pickle
 import random
 import shutil
 import tempfile
@@ -152,8 +153,18 @@ def set_rng_state(state: Mapping[str, Any]) -> None:
 def load_checkpoint(
     path: str | os.PathLike[str], map_location: str | torch.device = "cpu"
 ) -> dict[str, Any]:
-    """Load a training checkpoint (``weights_only``: no code runs on load)."""
-    ckpt = torch.load(os.fspath(path), map_location=map_location, weights_only=True)
+    """Load a training checkpoint (``weights_only``: no code runs on load). A file that
+    is not one (not a torch file, truncated, another kind of object) is a
+    ``ValueError`` saying so; a missing one is ``FileNotFoundError``."""
+    try:
+        ckpt = torch.load(os.fspath(path), map_location=map_location, weights_only=True)
+    except (FileNotFoundError, IsADirectoryError, PermissionError):
+        raise
+    except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError, OSError) as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ValueError(
+            f"{path}: not a MotionCNN training checkpoint (cannot be read: {first})"
+        ) from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{path}: not a MotionCNN training checkpoint")
     return ckpt
@@ -162,10 +173,13 @@ def load_checkpoint(
 def load_model(
     path: str | os.PathLike[str], device: str | torch.device = "cpu"
 ) -> tuple[MotionCNN, dict[str, Any]]:
-    """The model of a checkpoint (``last.pt``/``best.pt``), in eval mode on ``device``,
+    """The model of a checkpoint (``last.pt``/``best.pt``), in eval mode on ``device``
+    (its ``channel_names`` those it was trained on, where the checkpoint records them),
     and the checkpoint's run config (e.g. ``transpose_hw``, the input convention)."""
     ckpt = load_checkpoint(path)
     model = MotionCNN(**ckpt["model_config"], pretrained=False)
     model.load_state_dict(ckpt["model"])
+    names = ckpt.get("channel_names")  # absent in checkpoints before it was recorded
+    model.channel_names = [str(c) for c in names] if names is not None else None
     model.to(device).eval()
     return model, dict(ckpt.get("config") or {})

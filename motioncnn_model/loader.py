@@ -79,10 +79,26 @@ Transport = Literal["auto", "compressed", "packed", "raw"]
 
 
 def resolve_device(device: str | torch.device | None = "auto") -> torch.device:
-    """``"auto"`` (or None): CUDA if available, else CPU; anything else as given."""
+    """``"auto"`` (or None): CUDA if available, else CPU; anything else as given, checked:
+    a ``ValueError`` says why a name is not a device or a CUDA device is not here."""
     if device is None or (isinstance(device, str) and device == "auto"):
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(device)
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError):
+        raise ValueError(f"unknown device {device!r}: give cpu, cuda, cuda:N or auto") from None
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            build = "a CPU build" if torch.version.cuda is None else f"CUDA {torch.version.cuda}"
+            raise ValueError(
+                f"device {device!r}: no CUDA GPU is available (torch {torch.__version__}, "
+                f"{build}); use --device cpu or auto"
+            )
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise ValueError(
+                f"device {device!r}: this machine has {torch.cuda.device_count()} CUDA GPU(s)"
+            )
+    return dev
 
 
 class _HostBuffers:

@@ -168,6 +168,8 @@ class MotionCNN(nn.Module):
         self.in_channels = int(in_channels)
         self.n_modes = int(n_modes)
         self.n_steps = int(n_steps)
+        #: The input channels it was trained on (set from a checkpoint; None if unknown).
+        self.channel_names: list[str] | None = None
         self.head = nn.Linear(self.backbone.num_features, n_modes + n_modes * n_steps * 2)
         if full and state is not None:
             self.load_state_dict(state, strict=True)

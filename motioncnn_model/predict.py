@@ -28,6 +28,7 @@ predictions are so mapped back to the world.
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -68,6 +69,28 @@ def local_to_world(local: np.ndarray, current_xy: np.ndarray, yaw: np.ndarray) -
     return np.stack([wx, wy], axis=-1)
 
 
+def check_inputs_match(model: torch.nn.Module, channel_names: Sequence[str]) -> None:
+    """Raise ``ValueError`` unless rasters of ``channel_names`` are what ``model`` takes:
+    as many channels as its ``in_channels`` and, where the model knows them (from its
+    checkpoint), the same channels in the same order."""
+    names = list(channel_names)
+    trained = getattr(model, "channel_names", None)
+    if trained is not None and list(trained) != names:
+        pairs = enumerate(zip(names, trained))
+        differ = [f"{i}: {a!r} here, {b!r} trained" for i, (a, b) in pairs if a != b]
+        detail = "; ".join(differ[:3]) or f"{len(names)} channels here, {len(trained)} trained"
+        raise ValueError(
+            f"the inputs' raster channels differ from those the model was trained on "
+            f"({detail}): predict from inputs drawn with the run's preset and layers"
+        )
+    expected = getattr(model, "in_channels", None)
+    if expected is not None and expected != len(names):
+        raise ValueError(
+            f"the inputs have {len(names)} raster channels, the model takes {expected}: "
+            "predict from inputs drawn with the run's preset and layers"
+        )
+
+
 @torch.no_grad()
 def predict(
     model: torch.nn.Module,
@@ -91,6 +114,7 @@ def predict(
     (shard input only) predicts from moved frames (epoch 0 of its draws).
     """
     dataset = open_dataset(stores, shard_options, workers=max(1, num_workers))
+    check_inputs_match(model, dataset.channel_names)
     dev = resolve_device(device)
     use_amp = dev.type == "cuda" if amp is None else bool(amp)
     model = model.to(dev)

@@ -363,6 +363,7 @@ class Trainer:
             "rng_ranks": rngs,
             "world_size": self.world_size,
             "config": self.config.to_dict(),
+            "channel_names": list(self.train_set.channel_names),
         }
 
     def _restore(self, ckpt: Mapping[str, Any]) -> None:

@@ -80,3 +80,27 @@ def test_world_transform_matches_the_stored_ground_truth(real_store, real_record
         np.testing.assert_allclose(world[0][valid], gt_world[valid], atol=2e-3)
         checked += int(valid.sum())
     assert checked > 100
+
+
+def test_predict_refuses_rasters_the_model_does_not_take(small_store) -> None:
+    model = MotionCNN("test_resnet", in_channels=26)
+    with pytest.raises(ValueError, match="have 25 raster channels, the model takes 26"):
+        predict(model, [small_store], batch_size=4, device="cpu")
+    model = MotionCNN("test_resnet", in_channels=25)
+    model.channel_names = list(reversed(open_store(small_store).channel_names))
+    with pytest.raises(ValueError, match="differ from those the model was trained on"):
+        predict(model, [small_store], batch_size=4, device="cpu")
+
+
+def test_devices_are_checked_with_a_reason() -> None:
+    from motioncnn_model.loader import resolve_device
+
+    assert resolve_device("cpu") == torch.device("cpu")
+    with pytest.raises(ValueError, match="unknown device 'gpu'"):
+        resolve_device("gpu")
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="no CUDA GPU is available"):
+            resolve_device("cuda")
+    else:
+        with pytest.raises(ValueError, match="CUDA GPU"):
+            resolve_device(f"cuda:{torch.cuda.device_count()}")

@@ -29,6 +29,7 @@ from motioncnn_model.config import FIXED_ON_RESUME, TrainConfig, check_resume  #
 from motioncnn_model.train import Trainer  # noqa: E402
 from rasterkit.executors import SINGLE_THREAD_ENV  # noqa: E402
 from rasterkit.options import declared_options, option  # noqa: E402
+from rasterkit.store import open_store  # noqa: E402
 from rasterkit_cli.motioncnn import main  # noqa: E402
 from rasterkit_cli.options import config_options, config_values  # noqa: E402
 
@@ -292,6 +293,24 @@ def test_train_cli_end_to_end(small_store, small_val_store, tmp_path: Path) -> N
     assert preds["confidences"].shape == (14, 6)
     assert preds["trajectories_world"].shape == (14, 6, 80, 2)
     np.testing.assert_allclose(preds["confidences"].sum(-1), 1.0, rtol=1e-5)
+
+    # what predict refuses, in one line: a model of other channels, a file that is not
+    # a checkpoint, a device that is not one
+    assert best["channel_names"] == open_store(small_store).channel_names
+    other = dict(best, channel_names=["lanes", *best["channel_names"][1:]])
+    torch.save(other, tmp_path / "other.pt")
+    (tmp_path / "notes.pt").write_text("not a checkpoint")
+    predict_args = ["predict", "--store", small_val_store, "-o", str(preds_path)]
+    refused = [
+        (["--checkpoint", str(tmp_path / "other.pt")], "0: 'map_lanes' here, 'lanes' trained"),
+        (["--checkpoint", str(tmp_path / "notes.pt")], "not a MotionCNN training checkpoint"),
+        (["--checkpoint", str(run / "best.pt"), "--device", "gpu"], "unknown device 'gpu'"),
+    ]
+    for extra, message in refused:
+        result = runner.invoke(main, [*predict_args, *extra, "--workers", "0"])
+        lines = result.output.strip().splitlines()
+        assert result.exit_code == 1 and len(lines) == 1, result.output
+        assert message in lines[0] and "Traceback" not in result.output
 
     # an existing run is not overwritten; a resumed one may not change its recipe
     result = runner.invoke(main, args)
