@@ -130,6 +130,19 @@ def _expand_url(fs: Any, path: str) -> list[str]:
     return [fs.unstrip_protocol(p) for p in out]
 
 
+def _nothing_found(item: str) -> str:
+    """Why the input ``item`` gave no shard, in the words a user needs."""
+    local = None if is_url(item) or _has_glob(item) else os.path.expanduser(item)
+    if local is not None and not os.path.exists(local):
+        return f"{item}: no such file or directory"
+    if local is not None and os.path.isdir(local):
+        return (
+            f"{item} is a directory without TFRecord shards (*.tfrecord*) and not a "
+            "rasterkit store (no zarr.json)"
+        )
+    return f"no TFRecord shard matches {item!r}"
+
+
 def resolve_inputs(inputs: Iterable[str | os.PathLike[str]] | str | os.PathLike[str]) -> list[str]:
     """Expand inputs into a sorted, de-duplicated list of shard paths or URLs.
 
@@ -145,7 +158,7 @@ def resolve_inputs(inputs: Iterable[str | os.PathLike[str]] | str | os.PathLike[
         item = os.fspath(raw)
         found = _resolve_url(item) if is_url(item) else _resolve_local(item)
         if not found:
-            raise NoInputError(f"no TFRecord shard matches {item!r}")
+            raise NoInputError(_nothing_found(item))
         resolved.update(found)
     return sorted(resolved)
 

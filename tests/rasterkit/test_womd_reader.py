@@ -306,8 +306,13 @@ def test_resolve_nothing_matches(shard_dir: Path) -> None:
         resolve_inputs([str(shard_dir), missing])
     assert isinstance(info.value, RasterkitError)
     assert isinstance(info.value, FileNotFoundError)
-    with pytest.raises(NoInputError):
-        resolve_inputs([str(shard_dir / "sub" / "missing.tfrecord")])
+    missing_file = shard_dir / "sub" / "missing.tfrecord"
+    with pytest.raises(NoInputError, match="missing.tfrecord: no such file or directory"):
+        resolve_inputs([str(missing_file)])
+    empty = shard_dir / "empty"
+    empty.mkdir()
+    with pytest.raises(NoInputError, match="directory without TFRecord shards"):
+        resolve_inputs([str(empty)])
 
 
 def test_iter_inputs(shard_dir: Path) -> None:
