@@ -22,7 +22,7 @@ from typing import Any
 import click
 
 from motioncnn_model.config import TrainConfig, merge_resume_options
-from rasterkit_cli.common import CONTEXT
+from rasterkit_cli.common import CONTEXT, one_line_warnings
 from rasterkit_cli.motioncnn_evaluate import evaluate_command
 from rasterkit_cli.motioncnn_inputs import convert_options, shard_options
 from rasterkit_cli.motioncnn_submit import submit_command
@@ -49,6 +49,7 @@ TORCHRUN_COMMANDS = (
 @click.version_option(package_name="rasterkit")
 def main() -> None:
     """Train and run MotionCNN (Konev, Brodt, Sanakoyeu 2021) on rasterkit stores."""
+    one_line_warnings()
 
 
 def _fail(exc: BaseException) -> None:

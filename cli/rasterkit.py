@@ -38,7 +38,7 @@ import click  # noqa: E402
 
 from rasterkit.errors import RasterkitError, StoreExistsError  # noqa: E402
 from rasterkit.executors import StopRequest, single_thread_environment  # noqa: E402
-from rasterkit_cli.common import CONTEXT  # noqa: E402
+from rasterkit_cli.common import CONTEXT, one_line_warnings  # noqa: E402
 
 if TYPE_CHECKING:
     from rasterkit.convert import ConvertSummary, ShardResult
@@ -63,6 +63,7 @@ from rasterkit_cli.options import config_options  # noqa: E402
 def main() -> None:
     """Rasterize the Waymo Open Motion Dataset for MotionCNN into chunked zarr stores."""
     _end_startup_sigint()
+    one_line_warnings()
 
 
 def _end_startup_sigint() -> None:

@@ -7,6 +7,11 @@ class RasterkitError(Exception):
     """Base class of every error rasterkit raises on purpose."""
 
 
+class RasterkitWarning(UserWarning):
+    """Base class of the warnings rasterkit gives on purpose (the commands print them as
+    one ``warning: ...`` line)."""
+
+
 class RecordError(RasterkitError):
     """A record that cannot be used: corrupt, truncated, missing a feature, bad values.
 

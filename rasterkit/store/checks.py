@@ -29,7 +29,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from rasterkit.errors import StoreError
+from rasterkit.errors import RasterkitWarning, StoreError
 from rasterkit.store.format import (
     PARTS_GROUP,
     SCHEMA,
@@ -67,7 +67,7 @@ class DamagedStoreError(StoreError):
     a part missing or other than recorded, a chunk missing, bytes that do not decode."""
 
 
-class UnfinalizedStoreWarning(UserWarning):
+class UnfinalizedStoreWarning(RasterkitWarning):
     """A store opened before its conversion finished: a conversion is running or was
     interrupted, so its parts may still change; only committed parts are read."""
 

@@ -52,3 +52,19 @@ def test_show_takes_a_negative_index_from_the_end(example: Path, tmp_path: Path)
     assert last.read_bytes() == also_last.read_bytes()
     line = _one_line_error(runner.invoke(cli, ["show", str(example), str(-n - 1), "-o", "x"]))
     assert "out of range" in line and str(n) in line
+
+
+def test_rasterkit_warnings_are_one_line_others_keep_their_format(capsys):
+    import warnings
+
+    from rasterkit.store import UnfinalizedStoreWarning
+    from rasterkit_cli.common import one_line_warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("always")
+        one_line_warnings()
+        warnings.warn(UnfinalizedStoreWarning("s.zarr is not finalized"), stacklevel=1)
+        warnings.warn("something else", UserWarning, stacklevel=1)
+    err = capsys.readouterr().err.splitlines()
+    assert err[0] == "warning: s.zarr is not finalized"
+    assert "UserWarning: something else" in err[1] and __file__ in err[1]
