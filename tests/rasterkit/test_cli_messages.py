@@ -3,6 +3,8 @@ one line, no traceback, the flags the user can type."""
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -54,17 +56,21 @@ def test_show_takes_a_negative_index_from_the_end(example: Path, tmp_path: Path)
     assert "out of range" in line and str(n) in line
 
 
-def test_rasterkit_warnings_are_one_line_others_keep_their_format(capsys):
-    import warnings
+_WARN_BOTH = """
+import warnings
+from rasterkit.store import UnfinalizedStoreWarning
+from rasterkit_cli.common import one_line_warnings
+one_line_warnings()
+warnings.warn(UnfinalizedStoreWarning("s.zarr is not finalized"), stacklevel=1)
+warnings.warn("something else", UserWarning, stacklevel=1)
+"""
 
-    from rasterkit.store import UnfinalizedStoreWarning
-    from rasterkit_cli.common import one_line_warnings
 
-    with warnings.catch_warnings():
-        warnings.simplefilter("always")
-        one_line_warnings()
-        warnings.warn(UnfinalizedStoreWarning("s.zarr is not finalized"), stacklevel=1)
-        warnings.warn("something else", UserWarning, stacklevel=1)
-    err = capsys.readouterr().err.splitlines()
-    assert err[0] == "warning: s.zarr is not finalized"
-    assert "UserWarning: something else" in err[1] and __file__ in err[1]
+def test_rasterkit_warnings_are_one_line_others_keep_their_format():
+    """(In a fresh interpreter: pytest records the warnings of its own tests.)"""
+    run = subprocess.run(
+        [sys.executable, "-c", _WARN_BOTH], capture_output=True, text=True, timeout=120
+    )
+    err = [line for line in run.stderr.splitlines() if "oneDNN" not in line]
+    assert run.returncode == 0 and err[0] == "warning: s.zarr is not finalized", run.stderr
+    assert err[1] == "<string>:7: UserWarning: something else"

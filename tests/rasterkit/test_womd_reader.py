@@ -307,7 +307,7 @@ def test_resolve_nothing_matches(shard_dir: Path) -> None:
     assert isinstance(info.value, RasterkitError)
     assert isinstance(info.value, FileNotFoundError)
     missing_file = shard_dir / "sub" / "missing.tfrecord"
-    with pytest.raises(NoInputError, match="missing.tfrecord: no such file or directory"):
+    with pytest.raises(NoInputError, match=r"missing\.tfrecord: no such file or directory"):
         resolve_inputs([str(missing_file)])
     empty = shard_dir / "empty"
     empty.mkdir()
