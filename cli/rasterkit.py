@@ -9,6 +9,7 @@ import json
 import logging
 import os
 import shlex
+import shutil
 import signal
 import sys
 import tempfile
@@ -198,7 +199,7 @@ def convert(
                 executor, output = _dask_executor(scheduler, scheduler_file, output, quiet)
                 stack.enter_context(_quiet_dask_logs())
             if example:
-                inputs = _write_example(stack, quiet)
+                inputs = _write_example(quiet)
             n_shards = len(resolve_inputs(inputs))
             progress = stack.enter_context(_Progress(n_shards, quiet))
             summary = run_convert(
@@ -372,15 +373,33 @@ def _quiet_dask_logs() -> Iterator[None]:
         logger.setLevel(level)
 
 
-def _write_example(stack: contextlib.ExitStack, quiet: bool) -> list[str]:
-    """Write the built-in example's synthetic shards into a temporary directory that
-    ``stack`` removes; their paths."""
+#: The built-in example: synthetic WOMD shards (``rasterkit convert --example``).
+EXAMPLE_SHARDS, EXAMPLE_SCENARIOS_PER_SHARD = 2, 4
+
+
+def _write_example(quiet: bool) -> list[str]:
+    """The built-in example's synthetic shards, written once into a directory of the
+    system's temporary directory named by this version (seeded: the same bytes every
+    time), so that an example store can be resumed or repaired like any other; their
+    paths."""
+    from importlib.metadata import version
+
     from rasterkit.womd import write_example_dataset
 
-    tmp = stack.enter_context(tempfile.TemporaryDirectory(prefix="rasterkit-example-"))
-    inputs = write_example_dataset(tmp, n_shards=2, scenarios_per_shard=4, seed=0)
+    user = os.getuid() if hasattr(os, "getuid") else "user"
+    home = Path(tempfile.gettempdir()) / f"rasterkit-example-{user}-{version('rasterkit')}"
+    names = {f"training.tfrecord-{k:05d}-of-{EXAMPLE_SHARDS:05d}" for k in range(EXAMPLE_SHARDS)}
+    if not home.is_dir() or {p.name for p in home.iterdir()} != names:
+        tmp = tempfile.mkdtemp(prefix=f"{home.name}.", dir=home.parent)
+        write_example_dataset(tmp, EXAMPLE_SHARDS, EXAMPLE_SCENARIOS_PER_SHARD, seed=0)
+        shutil.rmtree(home, ignore_errors=True)  # e.g. thinned by a temp-file cleaner
+        try:
+            os.rename(tmp, home)  # complete, or not there: never half-written
+        except OSError:  # another run put it there meanwhile
+            shutil.rmtree(tmp, ignore_errors=True)
+    inputs = sorted(str(home / name) for name in names)
     if not quiet:
-        click.echo(f"generated {len(inputs)} synthetic WOMD shards in {tmp}", err=True)
+        click.echo(f"example: {len(inputs)} synthetic WOMD shards in {home}", err=True)
     return inputs
 
 

@@ -302,6 +302,12 @@ def test_cli_example_info_show(tmp_path):
     r = runner.invoke(cli, ["show", str(out), "100000", "-o", str(png)])
     assert r.exit_code != 0 and "out of range" in r.output
 
+    # The example's shards are the same files every time: its store resumes (and a
+    # damaged one is repaired) like any other.
+    r = runner.invoke(cli, ["convert", "--example", str(out), "-j", "1", "--resume"])
+    assert r.exit_code == 0, r.output
+    assert "shards: 0 converted, 2 already done (of 2)" in r.output
+
 
 def test_cli_layers_params_and_errors(shards, tmp_path):
     runner = CliRunner()
