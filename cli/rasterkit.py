@@ -134,7 +134,13 @@ class _Progress:
     is_flag=True,
     help="Convert a generated WOMD-schema example (2 synthetic shards); give just OUTPUT.zarr.",
 )
-@click.option("--workers", "-j", type=int, default=None, help="Local worker processes [CPUs].")
+@click.option(
+    "--workers",
+    "-j",
+    type=click.IntRange(min=1),
+    default=None,
+    help="Local worker processes [CPUs] (1: convert in this process).",
+)
 @click.option(
     "--scheduler",
     default=None,
@@ -574,7 +580,13 @@ def _print_info(report: dict[str, Any]) -> None:
 @main.command(context_settings={**CONTEXT, "ignore_unknown_options": True})
 @click.argument("store_path")
 @click.argument("index", type=int)
-@click.option("-o", "--out", type=click.Path(dir_okay=False), required=True, help="PNG file.")
+@click.option(
+    "-o",
+    "--out",
+    type=click.Path(dir_okay=False),
+    required=True,
+    help="Image file: PNG (another extension OpenCV writes, e.g. .jpg, picks that format).",
+)
 def show(store_path: str, index: int, out: str) -> None:
     """Draw sample INDEX of STORE_PATH (negative counts from the end): a colour composite
     with the future and every channel."""

@@ -63,6 +63,7 @@ from rasterkit.scene import Scene
 from rasterkit.store import (
     DEFAULT_RASTER_CODEC,
     DEFAULT_SHARD_SAMPLES,
+    RASTER_CODECS,
     PartWriter,
     StoreWriter,
     create_store,
@@ -134,7 +135,8 @@ class ConvertOptions:
     )
     raster_codec: str = option(
         DEFAULT_RASTER_CODEC,
-        help="Raster codec (see docs/store-format.md).",
+        help="Raster codec (sizes and speeds: docs/store-format.md).",
+        choices=tuple(RASTER_CODECS),
         flag="codec",
         resumable=False,
     )
@@ -495,11 +497,12 @@ def convert(
         summary.seconds = time.perf_counter() - t0
         _stop_point(stop, output, len(sources))
         if summary.failures:
+            others = len(summary.failures) < len(tasks) or summary.shards_resumed
             raise ShardError(
                 f"{len(summary.failures)} of {len(tasks)} shards failed:\n  "
                 + "\n  ".join(summary.failures)
-                + "\nThe other shards are committed; fix or skip the input, then rerun with "
-                "--resume."
+                + ("\nThe other shards are committed" if others else "\nNothing was committed")
+                + "; fix or skip the input, then rerun with --resume."
             )
         writer.finalize()
         _stop_point(stop, output, len(sources))

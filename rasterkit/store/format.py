@@ -334,6 +334,10 @@ def read_root_attrs(loc: Location) -> dict[str, Any]:
         if not loc.exists(""):
             raise StoreError(f"{loc.url}: no such store (nothing at that path)") from None
         raise StoreError(f"{loc.url}: not a rasterkit store (no zarr.json)") from None
+    except NotADirectoryError:
+        raise StoreError(
+            f"{loc.url}: a file, not a rasterkit store (a directory holding zarr.json)"
+        ) from None
     except (OSError, ValueError) as exc:
         raise StoreError(f"{loc.url}: unreadable root metadata: {exc}") from exc
     if meta.get("zarr_format") != 3 or meta.get("node_type") != "group":

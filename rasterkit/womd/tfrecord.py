@@ -194,6 +194,21 @@ def _read_exact(f: IO[bytes], n: int) -> bytes:
     return b"".join(parts)
 
 
+def _record_length(header: bytes, name: str, index: int, check_crc: bool = True) -> int:
+    """The payload length a 12-byte record header gives; raises
+    :class:`CorruptRecordError` for a short header or (``check_crc``) a bad length CRC.
+    At the first record that means the file is not a TFRecord file at all, most likely."""
+    hint = " - is it a TFRecord file?" if index == 0 else ""
+    if len(header) < 12:
+        raise CorruptRecordError(
+            f"truncated record header ({len(header)} of 12 bytes){hint}", name, index
+        )
+    length, length_crc = _HEADER.unpack(header)
+    if check_crc and masked_crc32c(header[:8]) != length_crc:
+        raise CorruptRecordError(f"bad length CRC (corrupt record header){hint}", name, index)
+    return int(length)
+
+
 def _read_frame(f: IO[bytes], name: str, index: int, check_crc: bool) -> bytes | None:
     """The payload of the record that starts at ``f``'s position, or None at the end of
     the file; raises :class:`CorruptRecordError` (naming ``name`` and ``index``) on a
@@ -201,13 +216,7 @@ def _read_frame(f: IO[bytes], name: str, index: int, check_crc: bool) -> bytes |
     header = _read_exact(f, 12)
     if not header:
         return None
-    if len(header) < 12:
-        raise CorruptRecordError(
-            f"truncated record header ({len(header)} of 12 bytes)", name, index
-        )
-    length, length_crc = _HEADER.unpack(header)
-    if check_crc and masked_crc32c(header[:8]) != length_crc:
-        raise CorruptRecordError("bad length CRC (corrupt record header)", name, index)
+    length = _record_length(header, name, index, check_crc)
     payload = _read_exact(f, length)
     if len(payload) < length:
         raise CorruptRecordError(
@@ -294,14 +303,7 @@ def record_offsets(source: str | os.PathLike[str]) -> list[int]:
         offset = 0
         while offset < size:
             index = len(offsets) - 1
-            header = _read_exact(f, 12)
-            if len(header) < 12:
-                raise CorruptRecordError(
-                    f"truncated record header ({len(header)} of 12 bytes)", name, index
-                )
-            length, length_crc = _HEADER.unpack(header)
-            if masked_crc32c(header[:8]) != length_crc:
-                raise CorruptRecordError("bad length CRC (corrupt record header)", name, index)
+            length = _record_length(_read_exact(f, 12), name, index)
             end = offset + 12 + length + 4
             if end > size:
                 raise CorruptRecordError(

@@ -44,6 +44,21 @@ def test_a_store_path_that_does_not_exist_says_so(tmp_path: Path) -> None:
         assert "no such store" in line and "zarr.json" not in line
 
 
+def test_a_file_given_as_a_store_or_a_shard_says_what_it_is_not(tmp_path: Path) -> None:
+    text = tmp_path / "notes.tfrecord"
+    text.write_text("hello\n")
+    runner = CliRunner()
+    line = _one_line_error(runner.invoke(cli, ["info", str(text)]))
+    assert "a file, not a rasterkit store" in line and "Errno" not in line
+    result = runner.invoke(cli, ["convert", str(text), str(tmp_path / "o.zarr"), "-j", "1"])
+    assert result.exit_code == 1 and "Traceback" not in result.output
+    assert "record 0: truncated record header (6 of 12 bytes) - is it a TFRecord file?" in (
+        result.output
+    )
+    # its only shard failed: nothing else is committed either
+    assert "Nothing was committed; fix or skip the input" in result.output
+
+
 def test_show_takes_a_negative_index_from_the_end(example: Path, tmp_path: Path) -> None:
     last, also_last = tmp_path / "last.png", tmp_path / "also-last.png"
     n = len(open_store(str(example)))
