@@ -83,14 +83,22 @@ def _check_launch(ddp: bool) -> None:
         )
 
 
-def _train_config(ctx: click.Context, values: dict[str, Any], resume: bool) -> TrainConfig:
+def _train_config(
+    ctx: click.Context, values: dict[str, Any], resume: bool, asked_to_resume: bool
+) -> TrainConfig:
     """The run's options: for a resumed run the saved ones with those given on the
-    command line on top, else the command's values (defaults included)."""
+    command line on top, else the command's values (defaults included).
+    ``asked_to_resume``: --resume was given (and --out holds no run when not ``resume``)."""
     if resume:
         saved = json.loads((Path(values["out"]) / "config.json").read_text())["options"]
         explicit = given_on_command_line(ctx, values)
         return merge_resume_options(saved, {k: values[k] for k in explicit})
     missing = missing_required(TrainConfig, values)
+    if missing and asked_to_resume:
+        raise click.UsageError(
+            f"{', '.join(missing)} is required: {values['out']} holds no run to resume, so "
+            "--resume starts one"
+        )
     if missing:
         raise click.UsageError(f"{', '.join(missing)} is required (unless resuming a run)")
     return TrainConfig(**values)
@@ -127,9 +135,10 @@ def train(ctx: click.Context, resume: bool, ddp: bool, **options: Any) -> None:
 
     _check_launch(ddp)
     values = config_values(TrainConfig, options)
+    asked_to_resume = resume
     resume = resume and (Path(options["out"]) / "last.pt").exists()
     try:
-        config = _train_config(ctx, values, resume)
+        config = _train_config(ctx, values, resume, asked_to_resume)
         session = distributed(config.device) if ddp else contextlib.nullcontext()
         with session:
             trainer = Trainer(config, resume=resume)

@@ -317,6 +317,9 @@ def test_train_cli_end_to_end(small_store, small_val_store, tmp_path: Path) -> N
     assert result.exit_code != 0 and "already holds a run" in result.output
     result = runner.invoke(main, ["train", "--out", str(run), "--resume", "--batch-size", "8"])
     assert result.exit_code != 0 and "batch_size" in result.output
+    empty = tmp_path / "empty"
+    result = runner.invoke(main, ["train", "--out", str(empty), "--resume"])
+    assert result.exit_code == 2 and f"{empty} holds no run to resume" in result.output
     # resuming with more steps continues the run
     result = runner.invoke(main, ["train", "--out", str(run), "--resume", "--steps", "6"])
     assert result.exit_code == 0, result.output
