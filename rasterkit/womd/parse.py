@@ -397,6 +397,18 @@ def parse_example(
         raise NotAnExampleError(f"record is not a tf.Example ({exc})", source, index) from None
 
 
+def _version_hint(spec: FeatureSpec, count: int, version: str | None) -> str:
+    """For a roadgraph feature of another size than the version given: the version its
+    size fits (the usual cause is a --womd-version that is not the records')."""
+    if version is None or not spec.name.startswith("roadgraph_samples/"):
+        return ""
+    width = spec.shape[1] if len(spec.shape) > 1 else 1
+    fits = detect_version(count // width) if count % width == 0 else None
+    if fits is None:
+        return ""
+    return f"; its size fits WOMD v{fits}, not v{version}: check --womd-version"
+
+
 def _collect(
     features: _WireFeatures | _ProtoFeatures,
     version: str | None,
@@ -429,7 +441,7 @@ def _collect(
         if count != spec.size:
             raise FeatureLengthError(
                 f"feature {spec.name} has {count} values, expected {spec.size} "
-                f"(shape {list(spec.shape)})",
+                f"(shape {list(spec.shape)}){_version_hint(spec, count, version)}",
                 source,
                 index,
                 feature=spec.name,

@@ -253,7 +253,9 @@ def test_version_detection() -> None:
     assert parse_example(raw, version="v1.2")["roadgraph_samples/id"].shape == (30000, 1)
     with pytest.raises(FeatureLengthError, match=r"roadgraph_samples/xyz.*90000.*60000"):
         parse_example(raw, version="1.1")
-    with pytest.raises(FeatureLengthError, match="roadgraph_samples/xyz"):
+    with pytest.raises(
+        FeatureLengthError, match=r"xyz.*fits WOMD v1\.1, not v1\.2: check --womd-version"
+    ):
         parse_example(make_example(4), version="1.2")
     with pytest.raises(ValueError, match="unknown WOMD version"):
         parse_example(raw, version="0.9")
