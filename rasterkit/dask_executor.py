@@ -36,8 +36,10 @@ Dask is optional: ``pip install 'rasterkit[dask]'``.
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import importlib
+import json
 import os
 import queue as queue_mod
 import re
@@ -165,6 +167,35 @@ def _check_address(address: str) -> None:
     except ValueError as exc:
         message = f"bad scheduler address {address!r}: {exc} (give tcp://HOST:PORT)"
         raise ValueError(message) from None
+
+
+def _file_address(path: str) -> str:
+    """The address in a scheduler file (``dask scheduler --scheduler-file PATH``)."""
+    with open(path) as f:
+        return str(json.load(f)["address"])
+
+
+async def _identify_scheduler(address: str, timeout: float) -> None:
+    """Connect to ``address`` and ask who answers (Dask's ``identity`` call, the
+    handshake alone): raise unless a Dask scheduler does, within ``timeout`` seconds.
+    (A bare connection, not a ``Client``: a client that fails half-way blocks the
+    interpreter's exit for a minute.)"""
+    from distributed.comm import connect
+
+    not_dask = ValueError("what answers there is not a Dask scheduler")
+    try:
+        comm = await connect(address, timeout=timeout)
+    except OSError:  # refused, unreachable, timed out: their own words
+        raise
+    except Exception as exc:  # the handshake read garbage (MemoryError included)
+        raise not_dask from exc
+    try:
+        await comm.write({"op": "identity", "reply": True})
+        reply = await asyncio.wait_for(comm.read(), timeout)
+    finally:
+        await comm.close()
+    if not isinstance(reply, dict) or reply.get("type") != "Scheduler":
+        raise not_dask
 
 
 def _connect_timeout() -> float:
@@ -372,7 +403,6 @@ class DaskExecutor(Executor):
         started by the run itself: nothing to check."""
         if self.local_workers is not None:
             return
-        distributed = _import_distributed()
         timeout = _connect_timeout()
         deadline = time.monotonic() + timeout
         if self.scheduler_file is not None:
@@ -390,14 +420,8 @@ class DaskExecutor(Executor):
         failure: list[BaseException] = []
 
         def connect() -> None:
-            where = {"scheduler_file": self.scheduler_file, "address": self.scheduler}
             try:
-                with distributed.Client(
-                    **{k: v for k, v in where.items() if v is not None},
-                    timeout=timeout,
-                    set_as_default=False,
-                ):
-                    pass
+                asyncio.run(_identify_scheduler(self._address(), timeout))
             except Exception as exc:
                 failure.append(exc)
 
@@ -413,6 +437,17 @@ class DaskExecutor(Executor):
                 f"cannot reach the Dask scheduler {where}: {failure[0]} (is it running, "
                 "and is the address its tcp://HOST:PORT?)"
             ) from failure[0]
+
+    def _address(self) -> str:
+        """The scheduler's address: given, or read from the scheduler file (retried
+        briefly, as Dask does: a scheduler that is starting may not have flushed it)."""
+        if self.scheduler is not None:
+            return self.scheduler
+        for _ in range(9):
+            with contextlib.suppress(ValueError, KeyError):
+                return _file_address(str(self.scheduler_file))
+            time.sleep(POLL_SECONDS)
+        return _file_address(str(self.scheduler_file))
 
     @contextlib.contextmanager
     def _client(self) -> Iterator[Any]:

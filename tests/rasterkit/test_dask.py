@@ -3,12 +3,14 @@ errors, progress, the CLI's --scheduler."""
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import logging
 import os
 import re
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -337,9 +339,21 @@ def test_an_absent_scheduler_is_one_line_and_leaves_no_output(tmp_path):
 
     out = tmp_path / "x.zarr"
     runner = CliRunner()
+    not_dask = socket.create_server(("127.0.0.1", 0))  # answers, but not as Dask does
+
+    def answer_garbage() -> None:
+        with contextlib.suppress(OSError):
+            while True:
+                conn, _ = not_dask.accept()
+                conn.sendall(b"HTTP/1.1 400 Bad Request\r\n\r\n" * 64)
+                conn.close()
+
+    threading.Thread(target=answer_garbage, daemon=True).start()
+    garbage = f"tcp://127.0.0.1:{not_dask.getsockname()[1]}"
     cases = [
         (["--scheduler", "tcp://127.0.0.1:1"], "cannot reach the Dask scheduler tcp://127.0.0.1:1"),
         (["--scheduler-file", str(tmp_path / "no.json")], "scheduler file " + str(tmp_path)),
+        (["--scheduler", garbage], "what answers there is not a Dask scheduler"),
     ]
     with dask.config.set({"distributed.comm.timeouts.connect": "1s"}):
         for extra, message in cases:
@@ -348,6 +362,7 @@ def test_an_absent_scheduler_is_one_line_and_leaves_no_output(tmp_path):
             assert result.exit_code == 1 and len(lines) == 1, result.output
             assert lines[0].startswith("Error: ") and message in lines[0]
             assert not out.exists() and not Path(f"{out}.lock").exists()
+    not_dask.close()
 
 
 @needs_dask
