@@ -24,7 +24,10 @@ import click
 from motioncnn_model.config import TrainConfig, merge_resume_options
 from rasterkit_cli.common import CONTEXT, one_line_warnings
 from rasterkit_cli.motioncnn_evaluate import evaluate_command
-from rasterkit_cli.motioncnn_inputs import convert_options, shard_options
+from rasterkit_cli.motioncnn_inputs import (
+    checkpoint_shard_options,
+    convert_options,
+)
 from rasterkit_cli.motioncnn_submit import submit_command
 from rasterkit_cli.motioncnn_visualize import visualize_command
 from rasterkit_cli.options import (
@@ -163,7 +166,7 @@ def train(ctx: click.Context, resume: bool, ddp: bool, **options: Any) -> None:
 @workers_option(2)
 @device_option()
 @click.option("--amp/--no-amp", default=None, help="bf16 autocast [on for CUDA].")
-@shard_options
+@checkpoint_shard_options
 @click.pass_context
 def predict(
     ctx: click.Context,

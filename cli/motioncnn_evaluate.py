@@ -12,12 +12,12 @@ import click
 from motioncnn_model.evaluate import PredictionMismatchError, evaluate, report_table, save_report
 from rasterkit_cli.common import CONTEXT
 from rasterkit_cli.motioncnn_inputs import (
+    checkpoint_shard_options,
     convert_options,
     load_checkpoint_model,
     load_predictions,
     open_store,
     predictions_option,
-    shard_options,
     store_option,
 )
 from rasterkit_cli.options import device_option, out_option
@@ -43,7 +43,7 @@ __all__ = ["evaluate_command"]
     show_default=True,
     help="Scenarios per metrics batch (bounds memory; the result does not depend on it).",
 )
-@shard_options
+@checkpoint_shard_options
 @click.pass_context
 def evaluate_command(
     ctx: click.Context,

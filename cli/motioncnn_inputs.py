@@ -30,6 +30,7 @@ from rasterkit_cli.options import config_options, given_on_command_line
 
 __all__ = [
     "SPEC_FIELDS",
+    "checkpoint_shard_options",
     "convert_options",
     "load_checkpoint_model",
     "load_predictions",
@@ -73,6 +74,18 @@ READ_FIELDS = (
 #: offers them (declared once, in :class:`~rasterkit.presets.SpecOptions` and
 #: :class:`~rasterkit.convert.ConvertOptions`).
 shard_options: Callable[[F], F] = config_options(TrainConfig, only=READ_FIELDS)
+
+#: :data:`shard_options` for commands that read shards for a checkpoint's model: the
+#: spec options not given are the checkpoint run's (:func:`convert_options`).
+checkpoint_shard_options: Callable[[F], F] = config_options(
+    TrainConfig,
+    only=READ_FIELDS,
+    shown_defaults={
+        "preset": "the checkpoint run's, else motioncnn",
+        "layers": "the checkpoint run's",
+        "params": "the checkpoint run's",
+    },
+)
 
 
 def convert_options(

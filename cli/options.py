@@ -91,14 +91,17 @@ def config_options(
     required: Collection[str] = (),
     exclude: Collection[str] = (),
     only: Collection[str] | None = None,
+    shown_defaults: Mapping[str, str] | None = None,
 ) -> Callable[[F], F]:
     """Decorate a command with one option per declared field of ``cls`` (only those in
     ``only`` if given, but never those in ``exclude`` or declared ``cli=False``), in
     field order; the fields named in ``required`` must be given on the command line
     (other fields without a default are left for the command to check, see
-    :func:`missing_required`)."""
+    :func:`missing_required`). ``shown_defaults``: the help's ``[default: ...]`` text
+    of fields whose default the command decides (e.g. a checkpoint's value)."""
     fields = [d for d in _on_command_line(cls, exclude) if only is None or d.name in only]
-    decorators = [_click_option(d, d.name in required) for d in fields]
+    shown = dict(shown_defaults or {})
+    decorators = [_click_option(d, d.name in required, shown.get(d.name)) for d in fields]
 
     def decorate(f: F) -> F:
         for deco in reversed(decorators):
@@ -113,8 +116,11 @@ def _on_command_line(cls: type, exclude: Collection[str] = ()) -> list[DeclaredO
     return [d for d in declared_options(cls, exclude=exclude) if d.spec.cli]
 
 
-def _click_option(d: DeclaredOption, required: bool) -> Callable[[F], F]:
-    """The click option of one declared field."""
+def _click_option(
+    d: DeclaredOption, required: bool, shown_default: str | None = None
+) -> Callable[[F], F]:
+    """The click option of one declared field (``shown_default``: the help's default
+    text instead of the field's default)."""
     spec = d.spec
     long = d.long_flag
     names = [spec.short, long] if spec.short else [long]
@@ -131,6 +137,8 @@ def _click_option(d: DeclaredOption, required: bool) -> Callable[[F], F]:
             kw["multiple"] = True
         elif not d.required:
             kw.update(default=d.default, show_default=d.default is not None)
+    if shown_default is not None:
+        kw["show_default"] = shown_default
     return click.option(*names, d.name, **kw)
 
 
