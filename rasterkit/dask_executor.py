@@ -43,6 +43,7 @@ import json
 import os
 import queue as queue_mod
 import re
+import signal
 import threading
 import time
 import uuid
@@ -55,6 +56,7 @@ from typing import Any
 from rasterkit.errors import RasterkitError
 from rasterkit.executors import (
     STOP_GRACE_SECONDS,
+    STOP_SIGNALS,
     Executor,
     ProgressFn,
     StopRequest,
@@ -206,8 +208,15 @@ def _connect_timeout() -> float:
     return float(parse_timedelta(dask.config.get("distributed.comm.timeouts.connect")))
 
 
-def _import_modules(names: tuple[str, ...]) -> None:
-    """Import ``names`` on a worker (the executor's ``preload``)."""
+def _prepare_worker(names: tuple[str, ...], ours: bool) -> None:
+    """Import ``names`` on a worker (the executor's ``preload``). ``ours``: the worker
+    process belongs to a ``local:N`` cluster of this run, so it ignores SIGINT and
+    SIGTERM, as local worker processes do (a Ctrl-C to the process group must not kill
+    it: the coordinator stops the run and closes the cluster)."""
+    if ours:
+        with contextlib.suppress(ValueError):  # not the process's main thread
+            for signum in STOP_SIGNALS:
+                signal.signal(signum, signal.SIG_IGN)
     for name in names:
         importlib.import_module(name)
 
@@ -509,9 +518,9 @@ class DaskExecutor(Executor):
                 return
 
         with self._client() as client:
-            if self.preload:
+            if self.preload or not self.remote:
                 try:
-                    client.run(_import_modules, self.preload)
+                    client.run(_prepare_worker, self.preload, not self.remote)
                 except Exception as exc:
                     raise WorkerSetupError(
                         f"Dask workers could not import {', '.join(self.preload)}: {exc} "

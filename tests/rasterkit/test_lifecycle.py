@@ -577,14 +577,22 @@ def test_os_errors_on_the_output_are_named_in_words(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
-def test_sigint_or_sigterm_during_a_dask_run_stops_cleanly(signum, shards, clean, tmp_path):
+@pytest.mark.parametrize(
+    "signum, group",
+    [(signal.SIGINT, False), (signal.SIGINT, True), (signal.SIGTERM, True)],
+)
+def test_sigint_or_sigterm_during_a_dask_run_stops_cleanly(signum, group, shards, clean, tmp_path):
+    """To the command, or to its process group (the local cluster's worker processes
+    too: they ignore it, and Dask does not restart them with warnings)."""
     pytest.importorskip("distributed")
     out = tmp_path / "dask.zarr"
-    proc = _start([*shards, str(out), "--scheduler", "local:2", "-q"])
+    proc = _start([*shards, str(out), "--scheduler", "local:2", "-q"], start_new_session=group)
     _at("mid-run", out, proc)
     assert proc.poll() is None, "the run ended before the signal"
-    os.kill(proc.pid, signum)
+    if group:
+        os.killpg(proc.pid, signum)
+    else:
+        os.kill(proc.pid, signum)
     _, err = proc.communicate(timeout=180)
     assert proc.returncode == 128 + signum, err
     line = INTERRUPTED.format(len(_committed(out)))
