@@ -544,15 +544,16 @@ class DaskExecutor(Executor):
                     futures[fut.key] = (fut, task)
                 done = distributed.as_completed([f for f, _ in futures.values()], loop=client.loop)
                 while not done.is_empty():
-                    if stop is not None and stop.is_set():
+                    stopping = stop is not None and stop.is_set()
+                    if not stopping:
+                        drain(POLL_SECONDS)
+                    if done.has_ready():
+                        for fut in done.next_batch(block=False):
+                            _, task = futures.pop(fut.key)
+                            drain()
+                            yield task, self._outcome(fut, relay)
+                    if stopping:  # what finished is yielded (its part recorded) first;
                         return  # the remaining futures are cancelled below
-                    drain(POLL_SECONDS)
-                    if not done.has_ready():
-                        continue
-                    for fut in done.next_batch(block=False):
-                        _, task = futures.pop(fut.key)
-                        drain()
-                        yield task, self._outcome(fut, relay)
             finally:
                 if futures:
                     client.cancel([f for f, _ in futures.values()])
