@@ -279,11 +279,14 @@ def convert_shard(task: ShardTask, report: Callable[[dict], None] | None = None)
         skipped = _convert_records(task, options, writer, result, seconds, progress)
         result.skipped = dict(sorted(skipped.items()))
         result.source_bytes = _source_size(task.source)
+        # The last report comes before the commit, never after it: a report is where a
+        # stopped task ends, and a task that ended after committing would leave its
+        # part committed but not recorded by the coordinator.
+        progress.flush(final=True)
         t0 = time.perf_counter()
         check_coordinator()  # a worker whose coordinator is gone does not commit
         summary = writer.commit({"source_info": result.source_info()})
         seconds["write"] += time.perf_counter() - t0
-    progress.flush(final=True)
     result.bytes_written = int(summary.get("bytes", 0))
     result.seconds = {
         **{stage: seconds[stage] for stage in ("read", "parse", "rasterize", "write")},

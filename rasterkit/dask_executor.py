@@ -24,10 +24,14 @@ reported is taken back (an event with negated counts), and when a task finishes 
 part of its counts whose events did not arrive yet is sent, so the totals that
 reach ``on_progress`` equal those of a run without failures.
 
-Stopping (``stop``, e.g. Ctrl-C) cancels the run's futures. A task that is executing
-sees that its worker marked it cancelled at its next report or right before it commits
-(:func:`~rasterkit.executors.check_coordinator`) and ends without committing; the run
-waits for those tasks to end before the client (and a local cluster) closes. When the
+Stopping (``stop``, e.g. Ctrl-C) works as for local workers: every worker is told that
+the run stopped, so tasks that have not started end at once, and a task that is
+executing ends without committing at its next report or right before it commits
+(:func:`~rasterkit.executors.check_coordinator`); tasks that finish meanwhile are
+yielded, so their parts are recorded. What has not ended within
+:data:`~rasterkit.executors.STOP_GRACE_SECONDS` (or at once on a second request) is
+cancelled, and the run waits for those tasks to end before the client (and a local
+cluster) closes. When the
 client itself dies, the scheduler cancels its tasks the same way, so they do not commit
 either, and the worker processes of a ``local:N`` cluster exit with it.
 
@@ -243,14 +247,31 @@ def _cancelled_check() -> Callable[[], bool]:
     return cancelled
 
 
-def _run_attempt(fn: TaskFn, task: Any, topic: str, index: int) -> _Attempt:
+#: On a worker: the runs whose coordinator asked them to stop (:func:`_stop_run`).
+_STOPPED_RUNS: set[str] = set()
+
+
+def _stop_run(run_id: str, stopped: bool = True) -> None:
+    """On a worker: mark run ``run_id`` stopped (or forget it): its attempts that start
+    end at once, running ones at their next report or before they commit."""
+    if stopped:
+        _STOPPED_RUNS.add(run_id)
+    else:
+        _STOPPED_RUNS.discard(run_id)
+
+
+def _run_attempt(fn: TaskFn, task: Any, topic: str, index: int, run_id: str) -> _Attempt:
     """One attempt of ``fn(task, report)`` on a Dask worker (a module-level function,
-    so that it pickles by reference). A cancelled attempt stops at its next report or
-    before it commits (:func:`~rasterkit.executors.check_coordinator`)."""
+    so that it pickles by reference). An attempt of a stopped run, or a cancelled one,
+    stops at its next report or before it commits
+    (:func:`~rasterkit.executors.check_coordinator`), at once if it had not started."""
     reporter = _TopicReporter(topic, index, uuid.uuid4().hex)
     out = _Attempt(index=index, attempt=reporter.attempt)
+    cancelled = _cancelled_check()
     try:
-        with task_guard(_cancelled_check()):
+        if run_id in _STOPPED_RUNS:
+            raise TaskStopped
+        with task_guard(lambda: run_id in _STOPPED_RUNS or cancelled()):
             out.result = fn(task, reporter)
     except RasterkitError as exc:
         out.failure = exc
@@ -537,29 +558,41 @@ class DaskExecutor(Executor):
                         task,
                         topic,
                         i,
+                        run_id,
                         key=f"rasterkit-shard-{name}-{run_id}",
                         pure=False,
                         retries=self.retries,
                     )
                     futures[fut.key] = (fut, task)
                 done = distributed.as_completed([f for f, _ in futures.values()], loop=client.loop)
+                stop_since: float | None = None
                 while not done.is_empty():
-                    stopping = stop is not None and stop.is_set()
-                    if not stopping:
-                        drain(POLL_SECONDS)
-                    if done.has_ready():
-                        for fut in done.next_batch(block=False):
-                            _, task = futures.pop(fut.key)
-                            drain()
-                            yield task, self._outcome(fut, relay)
-                    if stopping:  # what finished is yielded (its part recorded) first;
+                    if stop is not None and stop.is_set() and stop_since is None:
+                        stop_since = time.monotonic()
+                        with contextlib.suppress(Exception):  # the cluster is going away
+                            client.run(_stop_run, run_id)
+                    if stop_since is not None and (
+                        stop.urgent or time.monotonic() - stop_since > STOP_GRACE_SECONDS
+                    ):
                         return  # the remaining futures are cancelled below
+                    drain(POLL_SECONDS)
+                    if not done.has_ready():
+                        continue
+                    for fut in done.next_batch(block=False):
+                        _, task = futures.pop(fut.key)
+                        drain()
+                        outcome = self._outcome(fut, relay)
+                        if not isinstance(outcome, TaskStopped):  # stopped: wrote nothing
+                            yield task, outcome
             finally:
                 if futures:
                     client.cancel([f for f, _ in futures.values()])
                     _wait_for_cancelled(client, run_id, urgent=stop is not None and stop.urgent)
                 with contextlib.suppress(Exception):
                     client.unsubscribe_topic(topic)
+                if stop is not None and stop.is_set():
+                    with contextlib.suppress(Exception):
+                        client.run(_stop_run, run_id, False)
 
     @staticmethod
     def _outcome(fut: Any, relay: _ProgressRelay) -> Any:

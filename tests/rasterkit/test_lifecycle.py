@@ -33,7 +33,7 @@ from rasterkit.executors import (
 )
 from rasterkit.presets import get_preset
 from rasterkit.store import open_store
-from rasterkit.store.format import committed_parts
+from rasterkit.store.format import committed_parts, read_root_attrs
 from rasterkit.store.location import Location
 from rasterkit.store.lock import StoreLock, StoreLockedError, lock_path, read_lock
 from rasterkit.womd import write_example_dataset
@@ -82,6 +82,13 @@ def _assert_same_store(a_path: Path, b_path: Path) -> None:
 def _committed(out: Path) -> list[str]:
     """Parts committed on storage (their zarr.json says complete, under the final name)."""
     return sorted(p.name for p in committed_parts(Location(str(out))))
+
+
+def _recorded(out: Path) -> list[str]:
+    """Parts the store's root attributes record (what the coordinator learnt of)."""
+    if not (out / "zarr.json").exists():
+        return []
+    return sorted(p["name"] for p in read_root_attrs(Location(str(out)))["parts"])
 
 
 def _leftovers(out: Path) -> list[str]:
@@ -380,6 +387,7 @@ def test_sigint_or_sigterm_at_any_moment_stops_cleanly_and_resumes(
         line = line.replace("interrupted", "stopped by SIGTERM")
     assert err.splitlines() == [line]
     assert _leftovers(out) == [] and not Path(lock_path(str(out))).exists()
+    assert _recorded(out) == committed  # a part that was committed was also recorded
     if moment == "mid-run":
         assert 0 < len(committed) < N_SHARDS
     summary = convert(shards, str(out), _options(), resume=True)
@@ -486,7 +494,7 @@ def test_stop_request_ends_running_worker_tasks_without_committing(shards, clean
     with pytest.raises(ConversionInterrupted) as err:
         convert(shards, str(out), _options(), workers=2, stop=stop, on_progress=on_progress)
     assert records and err.value.committed == len(_committed(out)) < len(shards)
-    assert _leftovers(out) == []
+    assert _leftovers(out) == [] and _recorded(out) == _committed(out)
     convert(shards, str(out), _options(), resume=True, workers=2)
     _assert_same_store(clean, out)
 
@@ -599,6 +607,7 @@ def test_sigint_or_sigterm_during_a_dask_run_stops_cleanly(signum, group, shards
     if signum == signal.SIGTERM:
         line = line.replace("interrupted", "stopped by SIGTERM")
     assert err.splitlines() == [line]
+    assert _recorded(out) == _committed(out)
     assert _leftovers(out) == []
     convert(shards, str(out), _options(), resume=True)
     _assert_same_store(clean, out)
