@@ -31,9 +31,9 @@ executing ends without committing at its next report or right before it commits
 yielded, so their parts are recorded. What has not ended within
 :data:`~rasterkit.executors.STOP_GRACE_SECONDS` (or at once on a second request) is
 cancelled, and the run waits for those tasks to end before the client (and a local
-cluster) closes. When the
-client itself dies, the scheduler cancels its tasks the same way, so they do not commit
-either, and the worker processes of a ``local:N`` cluster exit with it.
+cluster) closes. When the client itself dies, the scheduler cancels its tasks, which
+see it the same way, so they do not commit either, and the worker processes of a
+``local:N`` cluster exit with it.
 
 Dask is optional: ``pip install 'rasterkit[dask]'``.
 """
@@ -47,7 +47,6 @@ import json
 import os
 import queue as queue_mod
 import re
-import signal
 import threading
 import time
 import uuid
@@ -60,13 +59,13 @@ from typing import Any
 from rasterkit.errors import RasterkitError
 from rasterkit.executors import (
     STOP_GRACE_SECONDS,
-    STOP_SIGNALS,
     Executor,
     ProgressFn,
     StopRequest,
     TaskFn,
     TaskStopped,
     check_coordinator,
+    ignore_stop_signals,
     task_guard,
 )
 
@@ -219,8 +218,7 @@ def _prepare_worker(names: tuple[str, ...], ours: bool) -> None:
     it: the coordinator stops the run and closes the cluster)."""
     if ours:
         with contextlib.suppress(ValueError):  # not the process's main thread
-            for signum in STOP_SIGNALS:
-                signal.signal(signum, signal.SIG_IGN)
+            ignore_stop_signals()
     for name in names:
         importlib.import_module(name)
 

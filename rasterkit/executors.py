@@ -317,15 +317,16 @@ def _run_in_worker(fn: TaskFn, task: Any, reporter: _PipeReporter) -> tuple[str,
         return "error", exc
 
 
-def _ignore_stop_signals() -> None:
-    """Ignore :data:`STOP_SIGNALS` here: the coordinator decides when this process stops."""
+def ignore_stop_signals() -> None:
+    """Ignore :data:`STOP_SIGNALS` in this process (a worker): its coordinator decides
+    when it stops. Only from the main thread (``ValueError`` elsewhere)."""
     for signum in STOP_SIGNALS:
         signal.signal(signum, signal.SIG_IGN)
 
 
 def _worker_main(conn: Any, lifeline: Any) -> None:
     """A local worker process: run the tasks the coordinator sends until it says stop."""
-    _ignore_stop_signals()
+    ignore_stop_signals()
     _hold_lifeline(lifeline)
     while True:
         try:
@@ -364,7 +365,7 @@ def _forkserver_lifeline() -> None:
     if not parent or parent != str(os.getppid()):
         return
     del os.environ[_FORKSERVER_ENV]
-    _ignore_stop_signals()
+    ignore_stop_signals()
     signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
     if die == "1" and set_parent_death_signal(signal.SIGKILL) and os.getppid() != int(parent):
         os._exit(1)
