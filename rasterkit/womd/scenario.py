@@ -225,18 +225,15 @@ def conversion_for(version: str | None) -> ScenarioConversion:
 # --------------------------------------------------------------------------- decoding
 
 _COMPILED: dict[str, ModuleType] = {}
-_LOCK = threading.Lock()
 
 
 def _compiled(name: str) -> ModuleType:
     """The compiled module ``rasterkit.womd.<name>``, imported on first use (numba's
-    import is slow, and tf.Example conversions never need it)."""
+    import is slow, and tf.Example conversions never need it). Threads that ask at
+    once wait for one import: the import system locks each module while it loads."""
     module = _COMPILED.get(name)
     if module is None:
-        with _LOCK:
-            module = _COMPILED.get(name)
-            if module is None:
-                module = _COMPILED[name] = importlib.import_module(f"rasterkit.womd.{name}")
+        module = _COMPILED[name] = importlib.import_module(f"rasterkit.womd.{name}")
     return module
 
 
