@@ -516,8 +516,9 @@ def info(store_path: str, as_json: bool) -> None:
 
 
 def _info_report(store: Store, store_path: str) -> dict[str, Any]:
-    """What ``info`` prints, as JSON-able data (reads every part's small fields and
-    raster metadata, so that a damaged part fails here)."""
+    """What ``info`` prints, as JSON-able data. It reads every part's small fields
+    (with its commit marker: a lost or other part fails here), in a few batched
+    requests on object stores, and no raster."""
     from rasterkit.scene import AGENT_TYPE_NAMES
 
     attrs = store.attrs

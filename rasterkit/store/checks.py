@@ -1,20 +1,20 @@
 """What a store must hold, checked when it is opened and when a part is first read.
 
-Two checks keep a damaged store from reading as a smaller or zero-filled one:
+Two checks keep a damaged store from reading as a smaller or zero-filled one, at a
+cost that does not grow with the number of parts:
 
-* **At open** (:func:`check_parts`), the committed parts on storage are compared with
-  the list the root attributes recorded (``parts``: name, samples, scenes) and, in a
-  finalized store, with its ``totals``. A finalized store whose parts differ fails to
-  open with :class:`DamagedStoreError` naming the parts and the repair; a store that
-  is not finalized (a conversion is running or was interrupted, so parts legitimately
-  appear) opens with its committed parts and an :class:`UnfinalizedStoreWarning`.
-  This costs nothing beyond the reads open does anyway (one ``zarr.json`` per part),
-  except on the error path.
-* **At a part's first read** (:func:`check_part_files`), every file the writer wrote
-  for the part (:func:`expected_files`: each array's ``zarr.json`` and every chunk,
-  the writer writes them all with ``write_empty_chunks``) must be present, so that a
-  missing chunk is an error naming the array, part and chunk, never zarr's fill
-  value. One ``stat`` per file on local storage, one listing per part on fsspec.
+* **At open** (:func:`open_parts`), a finalized store's recorded parts (the root's
+  ``parts`` list: name, samples, scenes) are compared with one listing of ``parts/``
+  and with its ``totals``: a recorded part without a directory, or a committed part
+  the root did not record, fails the open with :class:`DamagedStoreError` naming the
+  parts and the repair. A store that is not finalized (a conversion is running or
+  was interrupted, so parts legitimately appear) opens with its committed parts on
+  storage and an :class:`UnfinalizedStoreWarning`.
+* **At a part's first read** (:func:`check_marker`), the part's commit marker, read
+  together with its small fields, must say complete with the recorded counts; every
+  other file says itself that it is missing when it is read (a chunk is never read
+  through zarr without its presence known, so zarr's fill value never stands in for
+  a lost chunk).
 
 The full check of every byte against the per-part manifest is
 :func:`rasterkit.store.verify.verify_store` (``rasterkit verify``).
@@ -23,7 +23,6 @@ The full check of every byte against the per-part manifest is
 from __future__ import annotations
 
 import json
-import os
 import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -31,10 +30,13 @@ from typing import Any
 
 from rasterkit.errors import RasterkitWarning, StoreError
 from rasterkit.store.format import (
+    DEFAULT_SHARD_SAMPLES,
+    PART_ARRAYS,
     PARTS_GROUP,
-    SCHEMA,
     TMP_PREFIX,
     PartInfo,
+    committed_part,
+    committed_parts,
     part_meta_key,
 )
 from rasterkit.store.location import Location
@@ -43,11 +45,13 @@ __all__ = [
     "DamagedStoreError",
     "PartMismatch",
     "UnfinalizedStoreWarning",
-    "check_part_files",
-    "check_parts",
+    "check_marker",
     "chunk_keys",
     "compare_parts",
     "expected_files",
+    "missing_file",
+    "open_parts",
+    "part_repair",
     "part_state",
     "recorded_parts",
 ]
@@ -75,59 +79,75 @@ class UnfinalizedStoreWarning(RasterkitWarning):
 # ------------------------------------------------------------- expected files
 
 
-def chunk_keys(field: str, length: int, shard_samples: int) -> list[str]:
-    """The chunk (or shard) keys of array ``field`` of a part, relative to the array,
-    for ``length`` items (samples or scenes), as rasterkit writes them: the raster in
-    shards of ``shard_samples`` samples, every other array in one chunk (or one shard)
-    per part, none for an empty array."""
+def chunk_keys(array: str, length: int, shard_samples: int = DEFAULT_SHARD_SAMPLES) -> list[str]:
+    """The chunk (or shard) keys of ``array`` of a part (:data:`PART_ARRAYS`), relative
+    to the array, for ``length`` items (samples or scenes), as rasterkit writes them:
+    the raster in shards of ``shard_samples`` samples, every other array in one chunk
+    (or one shard) per part, none for an empty array."""
     if length <= 0:
         return []
-    zeros = "/".join("0" * len(SCHEMA[field].shape))
-    if field == "raster":
+    zeros = "/".join("0" * (PART_ARRAYS[array][1] - 1))
+    if array == "raster":
         n_shards = -(-length // shard_samples)
         return [f"c/{s}/{zeros}" for s in range(n_shards)]
-    return [f"c/0/{zeros}" if zeros else "c/0"]
+    return [f"c/0/{zeros}"]
 
 
 def expected_files(info: PartInfo, shard_samples: int) -> list[str]:
     """Every file of part ``info`` but its group ``zarr.json``, relative to the part:
     each array's ``zarr.json`` and chunks (see :func:`chunk_keys`), by array."""
     keys = []
-    for field, spec in SCHEMA.items():
-        length = info.n_samples if spec.level == "sample" else info.n_scenes
-        keys.append(f"{field}/zarr.json")
-        keys.extend(f"{field}/{k}" for k in chunk_keys(field, length, shard_samples))
+    for array, (level, _ndim) in PART_ARRAYS.items():
+        length = info.n_samples if level == "sample" else info.n_scenes
+        keys.append(f"{array}/zarr.json")
+        keys.extend(f"{array}/{k}" for k in chunk_keys(array, length, shard_samples))
     return keys
 
 
-def check_part_files(loc: Location, info: PartInfo, shard_samples: int) -> None:
-    """Raise :class:`DamagedStoreError` naming the array, part and key of every file of
-    part ``info`` that :func:`expected_files` lists and storage lacks.
-
-    Local storage: one ``stat`` per file. fsspec: one listing of the part.
-    """
-    prefix = f"{PARTS_GROUP}/{info.name}"
-    keys = expected_files(info, shard_samples)
-    if loc.local:
-        missing = [k for k in keys if not os.path.isfile(loc.path(f"{prefix}/{k}"))]
-    else:
-        present = loc.file_sizes(prefix)
-        missing = [k for k in keys if k not in present]
-    if missing:
-        shown = "; ".join(_missing_file(prefix, k) for k in missing[:_SHOWN])
-        more = f"; and {len(missing) - _SHOWN} more" if len(missing) > _SHOWN else ""
-        raise DamagedStoreError(
-            f"{loc.url}: damaged: part {info.name}: {shown}{more} (zarr would read it as "
-            f"its fill value); `rasterkit verify {loc.url}` lists every problem; delete "
-            f"{prefix} and rerun the conversion with --resume to rewrite the part"
-        )
-
-
-def _missing_file(prefix: str, key: str) -> str:
+def missing_file(prefix: str, key: str) -> str:
     """A missing file of a part (``prefix``) in words: its array and chunk key."""
     array, _, rest = key.partition("/")
     what = "metadata zarr.json" if rest == "zarr.json" else f"chunk {rest}"
-    return f"array {array}: {what} is missing ({prefix}/{key})"
+    return (
+        f"array {array}: {what} is missing ({prefix}/{key}; zarr would read it as its fill value)"
+    )
+
+
+def part_repair(loc: Location, name: str) -> str:
+    """How to repair one damaged part, for messages."""
+    return (
+        f"`rasterkit verify {loc.url}` lists every problem; delete {PARTS_GROUP}/{name} "
+        "and rerun the conversion with --resume to rewrite the part"
+    )
+
+
+def check_marker(loc: Location, info: PartInfo, blob: bytes | BaseException) -> dict[str, Any]:
+    """The attributes of part ``info``'s commit marker (its group ``zarr.json``, read as
+    ``blob`` or the error reading it raised), checked to say complete with the counts
+    the root recorded; :class:`DamagedStoreError` naming the repair otherwise."""
+    key = part_meta_key(info.name)
+    if isinstance(blob, (FileNotFoundError, NotADirectoryError)):
+        why = marker_state(loc, info.name, None)
+    elif isinstance(blob, BaseException):
+        raise DamagedStoreError(f"{loc.url}: {key} cannot be read: {blob}")
+    else:
+        why = marker_state(loc, info.name, blob)
+    if why is None:
+        attrs = json.loads(blob)["attributes"]
+        got = (int(attrs["n_samples"]), int(attrs["n_scenes"]))
+        if got == (info.n_samples, info.n_scenes):
+            return dict(attrs)
+        message = (
+            f"part {info.name} holds {counted(got[0], 'sample')}, {counted(got[1], 'scene')}; "
+            f"the root records {counted(info.n_samples, 'sample')}, "
+            f"{counted(info.n_scenes, 'scene')}"
+        )
+    else:
+        message = (
+            f"part {info.name} ({counted(info.n_samples, 'sample')}, "
+            f"{counted(info.n_scenes, 'scene')}) is recorded but not on storage: {why}"
+        )
+    raise DamagedStoreError(f"{loc.url}: damaged: {message}; {REPAIR.replace('STORE', loc.url)}")
 
 
 # ------------------------------------------------------ parts against the root
@@ -159,21 +179,34 @@ def recorded_parts(attrs: Mapping[str, Any]) -> dict[str, tuple[int, int]]:
 
 def part_state(loc: Location, name: str) -> str:
     """Why part ``name`` is not committed, in words (for messages)."""
-    key = f"{PARTS_GROUP}/{name}"
     try:
         blob = loc.read(part_meta_key(name))
     except (FileNotFoundError, NotADirectoryError):
+        blob = None
+    return marker_state(loc, name, blob) or f"its {PARTS_GROUP}/{name}/zarr.json says it is"
+
+
+def marker_state(loc: Location, name: str, blob: bytes | None) -> str | None:
+    """Why part ``name``, whose commit marker holds ``blob`` (None: absent), is not a
+    committed part, in words; None if it is one."""
+    key = f"{PARTS_GROUP}/{name}"
+    if blob is None:
         if not loc.exists(key):
             return f"no {key} directory"
         return f"its {key}/zarr.json (the commit marker) is missing"
     try:
         meta = json.loads(blob)
-        complete = (meta.get("attributes") or {}).get("complete")
+        attrs = meta.get("attributes") or {}
+        complete = attrs.get("complete")
     except (ValueError, AttributeError):
         return f"its {key}/zarr.json is unreadable (truncated or corrupt)"
     if complete is not True:
         return f"its {key}/zarr.json does not say complete (never committed)"
-    return f"its {key}/zarr.json lacks n_samples or n_scenes"
+    try:
+        int(attrs["n_samples"]), int(attrs["n_scenes"])
+    except (KeyError, TypeError, ValueError):
+        return f"its {key}/zarr.json lacks n_samples or n_scenes"
+    return None
 
 
 def compare_parts(
@@ -209,15 +242,7 @@ def compare_parts(
                 )
             )
     for name in sorted(set(on_storage) - set(recorded)):
-        info = on_storage[name]
-        out.append(
-            PartMismatch(
-                name,
-                f"part {name} ({counted(info.n_samples, 'sample')}) is on storage but not "
-                "recorded "
-                "in the root attributes",
-            )
-        )
+        out.append(_unrecorded(on_storage[name]))
     if attrs.get("finalized"):
         out.extend(_totals_mismatch(attrs, recorded))
     return out
@@ -244,25 +269,67 @@ def _totals_mismatch(
     return []
 
 
-def check_parts(loc: Location, attrs: Mapping[str, Any], committed: Sequence[PartInfo]) -> None:
-    """The open check: raise :class:`DamagedStoreError` if the store is finalized and its
-    committed parts differ from the root attributes (:func:`compare_parts`); warn
-    (:class:`UnfinalizedStoreWarning`) if it is not finalized."""
-    mismatches = compare_parts(loc, attrs, committed)
-    if attrs.get("finalized"):
+def open_parts(loc: Location, attrs: Mapping[str, Any]) -> list[PartInfo]:
+    """The open check, and the parts a reader reads.
+
+    A **finalized** store's parts are the root's ``parts`` list; they are checked
+    against one listing of ``parts/`` (a recorded part without a directory, a
+    committed part the root did not record) and the ``totals``, without reading any
+    part (each part's commit marker is checked at its first read, by
+    :func:`check_marker`). A mismatch raises :class:`DamagedStoreError` naming the
+    parts and the repair. A store **not finalized** (a conversion is running or was
+    interrupted, so parts legitimately appear) is read by its committed parts on
+    storage (one marker read per part) with an :class:`UnfinalizedStoreWarning`.
+    """
+    if not attrs.get("finalized"):
+        committed = committed_parts(loc)
+        message = (
+            f"{loc.url} is not finalized (a conversion is running or was interrupted; "
+            f"`rasterkit convert ... --resume` finishes it): reading its "
+            f"{counted(len(committed), 'committed part')}"
+        )
+        mismatches = compare_parts(loc, attrs, committed)
         if mismatches:
-            raise DamagedStoreError(
-                f"{loc.url}: damaged: {_joined(mismatches)}; {REPAIR.replace('STORE', loc.url)}"
+            message += f"; {_joined(mismatches)}"
+        warnings.warn(UnfinalizedStoreWarning(message), stacklevel=4)
+        return committed
+    recorded = recorded_parts(attrs)
+    present = {n for n in loc.listdir(PARTS_GROUP) if _is_part_entry(n)}
+    mismatches = []
+    for name, (n, s) in sorted(recorded.items()):
+        if name not in present:
+            mismatches.append(
+                PartMismatch(
+                    name,
+                    f"part {name} ({counted(n, 'sample')}, {counted(s, 'scene')}) is recorded "
+                    f"but not on storage: no {PARTS_GROUP}/{name} directory",
+                )
             )
-        return
-    message = (
-        f"{loc.url} is not finalized (a conversion is running or was interrupted; "
-        f"`rasterkit convert ... --resume` finishes it): reading its "
-        f"{counted(len(committed), 'committed part')}"
-    )
+    for name in sorted(present - set(recorded)):
+        info = committed_part(loc, name)  # only where the listing shows an extra entry
+        if info is not None:
+            mismatches.append(_unrecorded(info))
+    mismatches.extend(_totals_mismatch(attrs, recorded))
     if mismatches:
-        message += f"; {_joined(mismatches)}"
-    warnings.warn(UnfinalizedStoreWarning(message), stacklevel=4)
+        raise DamagedStoreError(
+            f"{loc.url}: damaged: {_joined(mismatches)}; {REPAIR.replace('STORE', loc.url)}"
+        )
+    return [PartInfo(name, n, s) for name, (n, s) in sorted(recorded.items())]
+
+
+def _is_part_entry(name: str) -> bool:
+    """Whether ``name`` under ``parts/`` may be a part (not hidden, not a file of the
+    group or a half-written file)."""
+    return not name.startswith(".") and name != "zarr.json" and not name.endswith(".partial")
+
+
+def _unrecorded(info: PartInfo) -> PartMismatch:
+    """A committed part the root attributes did not record."""
+    return PartMismatch(
+        info.name,
+        f"part {info.name} ({counted(info.n_samples, 'sample')}) is on storage but not "
+        "recorded in the root attributes",
+    )
 
 
 def counted(n: int, what: str) -> str:

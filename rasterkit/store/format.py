@@ -20,6 +20,7 @@ import numcodecs
 import numcodecs.blosc
 import numcodecs.zstd
 import numpy as np
+import zarr
 from zarr.codecs import BloscCodec, ZstdCodec
 
 from rasterkit.errors import StoreError
@@ -50,7 +51,14 @@ __all__ = [
 ]
 
 FORMAT_NAME = "rasterkit.store"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+#: Format versions this rasterkit refuses, with how to bring such a store up to date.
+OLD_FORMATS = {
+    1: "format 1 keeps each small field in an array of its own (about 40 files a part, "
+    "one request each on an object store); convert the inputs again, or run "
+    "`rasterkit upgrade STORE`, which rewrites the small fields in place and keeps the "
+    "rasters",
+}
 
 PARTS_GROUP = "parts"
 #: The commit-marker file that rasterkit wrote beside a part's ``zarr.json`` before
@@ -89,6 +97,8 @@ RASTER_CODECS: dict[str, dict[str, Any]] = {
 DEFAULT_RASTER_CODEC = "zstd-3"
 #: The compressor of every array but the raster.
 SMALL_ARRAY_CODEC = {"name": "zstd", "level": 3}
+#: Decodes a chunk of the record arrays (zarr's bytes codec + zstd: the raw bytes).
+SMALL_DECODER = numcodecs.zstd.Zstd()
 
 PART_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")
 #: A shard index entry (offset and size) of this value marks an empty inner chunk.
@@ -181,6 +191,22 @@ SHARDED_SCENE_FIELDS = ("gt_trajectory", "gt_valid")
 SMALL_SCENE_FIELDS: tuple[str, ...] = tuple(
     k for k in SCENE_FIELDS if k not in SHARDED_SCENE_FIELDS
 )
+
+#: The arrays of a part: array -> (level, number of dimensions). ``samples`` and
+#: ``scenes`` hold the small fields of a level packed into one record per item (see
+#: :func:`record_dtype`), so a part's small fields are two objects, read at once.
+PART_ARRAYS: dict[str, tuple[str, int]] = {
+    "raster": ("sample", 4),
+    "samples": ("sample", 2),
+    "scenes": ("scene", 2),
+    "gt_trajectory": ("scene", 4),
+    "gt_valid": ("scene", 3),
+}
+#: The record array of each level and the fields packed in it.
+RECORD_ARRAYS: dict[str, tuple[str, tuple[str, ...]]] = {
+    "sample": ("samples", SMALL_SAMPLE_FIELDS),
+    "scene": ("scenes", SMALL_SCENE_FIELDS),
+}
 
 
 def part_name(source_index: int, width: int = 5) -> str:
@@ -323,6 +349,140 @@ def chunk_encoder(codec: Mapping[str, Any]) -> Callable[[np.ndarray], bytes]:
     raise StoreError(f"unknown raster codec {name!r}")
 
 
+# -------------------------------------------------------------------- records
+
+#: The ``description`` attribute of the record arrays, for readers of other languages.
+RECORD_DESCRIPTION = (
+    "one packed little-endian record per item, fields in the order of the 'fields' "
+    "attribute ([name, numpy dtype, shape]; text is NUL-padded UTF-8); numpy: "
+    "a[:].view(numpy.dtype([(n, d, tuple(s)) for n, d, s in fields]))"
+)
+
+
+def record_dtype(level: str, dims: Mapping[str, int], str_width: int = 1) -> np.dtype:
+    """The packed record of one item (sample or scene) in the level's record array
+    (:data:`RECORD_ARRAYS`): the level's small fields in schema order, little endian,
+    no padding; text as UTF-8 bytes of ``str_width`` (NUL padded)."""
+    _array, names = RECORD_ARRAYS[level]
+    fields = []
+    for name in names:
+        spec = SCHEMA[name]
+        dtype = (
+            f"S{max(1, str_width)}"
+            if spec.dtype == "str"
+            else np.dtype(spec.dtype).newbyteorder("<")
+        )
+        fields.append((name, dtype, spec.item_shape(dims)))
+    return np.dtype(fields)
+
+
+def record_layout(dtype: np.dtype) -> list[list[Any]]:
+    """The JSON form of a record dtype: ``[[name, numpy dtype string, shape], ...]``
+    (``numpy.dtype([(n, d, tuple(s)) for n, d, s in layout])`` rebuilds it)."""
+    assert dtype.fields is not None
+    out = []
+    for name in dtype.names or ():
+        sub = dtype.fields[name][0]
+        base, shape = sub.subdtype if sub.subdtype else (sub, ())
+        out.append([name, base.str, list(shape)])
+    return out
+
+
+def layout_dtype(layout: Any, level: str, dims: Mapping[str, int]) -> np.dtype:
+    """The record dtype that a stored layout describes, checked to hold exactly the
+    level's fields with the schema's dtypes and shapes; ValueError otherwise."""
+    try:
+        dtype = np.dtype([(str(n), str(d), tuple(int(v) for v in s)) for n, d, s in layout])
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"malformed record layout ({exc})") from None
+    width = 1
+    if "scenario_id" in (dtype.names or ()):
+        width = dtype.fields["scenario_id"][0].itemsize
+    if dtype != record_dtype(level, dims, width):
+        raise ValueError(f"record layout {layout} is not the {level} fields of the schema")
+    return dtype
+
+
+def pack_records(
+    arrays: Mapping[str, np.ndarray], level: str, dims: Mapping[str, int]
+) -> tuple[np.ndarray, np.dtype]:
+    """The level's small fields of ``n`` items as an (n, record bytes) uint8 array,
+    and the record dtype (text as wide as its longest item)."""
+    _array, names = RECORD_ARRAYS[level]
+    n = len(arrays[names[0]])
+    width = 1
+    encoded = {}
+    for name in names:
+        if SCHEMA[name].dtype == "str":
+            items = [str(v).encode("utf-8") for v in arrays[name]]
+            if any(b"\0" in b for b in items):
+                raise StoreError(f"field {name!r}: text with a NUL character cannot be stored")
+            width = max([width, *map(len, items)])
+            encoded[name] = np.array(items, dtype=f"S{width}") if items else np.zeros(0, "S1")
+    dtype = record_dtype(level, dims, width)
+    records = np.zeros(n, dtype=dtype)
+    for name in names:
+        records[name] = encoded.get(name, arrays[name])
+    return records.view(np.uint8).reshape(n, dtype.itemsize), dtype
+
+
+def unpack_records(raw: bytes | np.ndarray, dtype: np.dtype) -> dict[str, np.ndarray]:
+    """The fields of a record array's bytes, each a contiguous array (text as numpy
+    ``str``); ValueError if the bytes are not whole records."""
+    buf = np.frombuffer(raw, dtype=np.uint8)
+    if buf.size % dtype.itemsize:
+        raise ValueError(f"{buf.size} bytes are not whole records of {dtype.itemsize} bytes")
+    records = buf.view(dtype)
+    out = {}
+    for name in dtype.names or ():
+        column = records[name]
+        if column.dtype.kind == "S":
+            out[name] = np.char.decode(column, "utf-8") if len(column) else np.zeros(0, "U1")
+        else:
+            out[name] = column.astype(np.dtype(SCHEMA[name].dtype))  # a native, contiguous copy
+    return out
+
+
+def raster_array(
+    group: Any, n: int, dims: Mapping[str, int], shard: int, codec: Mapping[str, Any]
+) -> Any:
+    """Create the (n, C, H, W) raster array of a part in zarr ``group`` (metadata only):
+    the one definition of its chunking and codecs, used by the writer and, through
+    :func:`raster_meta`, by the reader."""
+    c, h, w = dims["C"], dims["H"], dims["W"]
+    return group.create_array(
+        "raster",
+        shape=(n, c, h, w),
+        dtype="uint8",
+        chunks=(1, c, h, w),
+        shards=(shard, c, h, w),
+        compressors=zarr_compressors(codec),
+        fill_value=0,
+        config={"write_empty_chunks": True},
+        dimension_names=("sample", "channel", "y", "x"),
+    )
+
+
+def raster_meta(
+    n: int, dims: Mapping[str, int], shard: int, codec: Mapping[str, Any]
+) -> dict[str, Any]:
+    """The ``zarr.json`` of a part's raster array of ``n`` samples, as the writer
+    writes it (built in memory; no I/O)."""
+    key = (dims["C"], dims["H"], dims["W"], int(shard), json.dumps(dict(codec), sort_keys=True))
+    meta = _RASTER_META.get(key)
+    if meta is None:
+        files: dict[str, Any] = {}
+        raster_array(
+            zarr.create_group(store=zarr.storage.MemoryStore(files)), 0, dims, shard, codec
+        )
+        meta = json.loads(files["raster/zarr.json"].to_bytes())
+        _RASTER_META[key] = meta
+    return {**meta, "shape": [int(n), *meta["shape"][1:]]}
+
+
+_RASTER_META: dict[tuple[Any, ...], dict[str, Any]] = {}
+
+
 # -------------------------------------------------------------- root and parts
 
 
@@ -348,6 +508,8 @@ def read_root_attrs(loc: Location) -> dict[str, Any]:
             f"{loc.url}: not a rasterkit store (format attribute {attrs.get('format')!r})"
         )
     version = attrs.get("format_version")
+    if version in OLD_FORMATS:
+        raise StoreError(f"{loc.url}: store format version {version}: {OLD_FORMATS[version]}")
     if version != FORMAT_VERSION:
         raise StoreError(
             f"{loc.url}: store format version {version!r}; this rasterkit reads "

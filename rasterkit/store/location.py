@@ -86,6 +86,29 @@ class Location:
                 return f.read()
         return bytes(self.fs.cat_file(self.path(key)))
 
+    def read_many(self, keys: list[str]) -> dict[str, Any]:
+        """The bytes at each key, or the exception reading it raised
+        (FileNotFoundError where absent); one concurrent ``cat`` on fsspec."""
+        out: dict[str, Any] = {}
+        if self.local or len(keys) < 2:
+            for key in keys:
+                try:
+                    out[key] = self.read(key)
+                except Exception as exc:
+                    out[key] = exc
+            return out
+        paths = {self.path(k): k for k in keys}
+        try:
+            blobs = self.fs.cat(list(paths), on_error="return")
+        except FileNotFoundError:  # every path absent
+            blobs = {}
+        strip = self.fs._strip_protocol
+        found = {strip(str(p)): b for p, b in blobs.items()}
+        for path, key in paths.items():
+            blob = found.get(strip(path), FileNotFoundError(path))
+            out[key] = blob if isinstance(blob, BaseException) else bytes(blob)
+        return out
+
     def read_json(self, key: str) -> Any:
         """The JSON document at ``key``."""
         return json.loads(self.read(key))

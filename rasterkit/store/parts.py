@@ -1,16 +1,15 @@
-"""Reading one committed part: its arrays, small fields, scenes and rasters.
+"""Reading one committed part: its small fields, scenes and rasters.
 
 :class:`PartReader` is the per-part handle the reader (:class:`~rasterkit.store.Store`)
-keeps: the part's zarr arrays, opened once, its small per-sample and per-scene fields,
-read whole on first use, and its :class:`PartRasters`, which read rasters straight
-from the shard files where the direct decoder (:mod:`rasterkit.store.shards`)
-handles the array (zarr indexing otherwise), with a cache of parsed shard indices and
-the store-wide :class:`OpenFiles` cache of file descriptors. Handles belong to one
-process; the reader makes new ones after a fork.
+keeps: the part's small per-sample and per-scene fields (two record objects, fetched
+together with the commit marker on first use, in one batch for many parts), the
+sharded ground truth (through zarr) and its :class:`PartRasters`, which reads rasters
+straight from the shard files with the direct decoder (:mod:`rasterkit.store.shards`),
+caching parsed shard indices; local reads go through the store-wide
+:class:`OpenFiles` cache of file descriptors, fsspec reads through batched
+``cat_ranges``. Handles belong to one process; the reader makes new ones after a fork.
 
-Before its first read a part checks that every file the writer wrote for it is
-there (:func:`~rasterkit.store.checks.check_part_files`), and every array it opens
-must have the part's length; whatever fails to open or decode raises
+Whatever is missing, other than the root recorded, or does not decode raises
 :class:`~rasterkit.store.checks.DamagedStoreError` naming the part, the array and,
 for rasters, the shard: reads never return zarr's fill value for a lost chunk.
 """
@@ -21,25 +20,34 @@ import contextlib
 import os
 import threading
 from collections import OrderedDict
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
 import zarr
 
 from rasterkit.errors import StoreError
-from rasterkit.store.checks import DamagedStoreError, check_part_files
+from rasterkit.store.checks import (
+    DamagedStoreError,
+    check_marker,
+    chunk_keys,
+    missing_file,
+    part_repair,
+)
 from rasterkit.store.format import (
     MAX_U64,
+    PART_ARRAYS,
     PARTS_GROUP,
-    SCHEMA,
+    RECORD_ARRAYS,
     SHARDED_SCENE_FIELDS,
-    SMALL_SAMPLE_FIELDS,
-    SMALL_SCENE_FIELDS,
+    SMALL_DECODER,
     PartInfo,
+    layout_dtype,
+    part_meta_key,
+    unpack_records,
 )
 from rasterkit.store.location import Location
-from rasterkit.store.shards import ShardedRaster, Unsupported
+from rasterkit.store.shards import ShardedRaster
 
 __all__ = ["OpenFiles", "PartRasters", "PartReader"]
 
@@ -99,15 +107,45 @@ def damaged(where: str, exc: BaseException) -> DamagedStoreError:
     return DamagedStoreError(f"{where}: {reason}")
 
 
-class PartRasters:
-    """The raster array of one committed part, read.
+#: A byte range of a store file: (key, start, nbytes); a negative start counts from
+#: the end of the file (the last ``-start`` bytes, ``nbytes`` of them).
+Range = tuple[str, int, int]
 
-    ``direct`` asks for the direct shard decoder; :attr:`shards` is its layout, or
-    None where the decoder does not handle the array (or ``direct`` is off) and
-    rasters are read by zarr indexing from the array ``zarr_array()`` returns.
-    ``shape`` is the (N, C, H, W) the part must have; an array of another shape, a
-    metadata file that does not parse and a chunk that does not decode raise
-    :class:`DamagedStoreError`.
+
+def read_ranges(loc: Location, files: OpenFiles, ranges: Sequence[Range]) -> list[Any]:
+    """The bytes of each range, or the exception reading it raised: positional reads on
+    local storage, one concurrent ``cat_ranges`` on fsspec (latency overlaps)."""
+    if loc.local:
+        out: list[Any] = []
+        for key, start, nbytes in ranges:
+            try:
+                out.append(files.pread(key, nbytes, start))
+            except Exception as exc:
+                out.append(exc)
+        return out
+    if not ranges:
+        return []
+    paths = [loc.path(key) for key, _, _ in ranges]
+    starts = [start for _, start, _ in ranges]
+    ends = [None if start < 0 else start + nbytes for _, start, nbytes in ranges]
+    try:
+        blobs = loc.fs.cat_ranges(paths, starts, ends, on_error="return")
+    except Exception as exc:  # a file system that raises for the batch
+        return [exc] * len(ranges)
+    return [b if isinstance(b, BaseException) else bytes(b) for b in blobs]
+
+
+class PartRasters:
+    """The raster array of one committed part: where each sample's inner chunk lies
+    and how it decodes.
+
+    :attr:`shards` is the direct decoder's layout (from ``meta``, the array's
+    ``zarr.json``), or None (``meta`` None) where rasters are read through zarr from
+    the array ``zarr_array()`` returns. With the layout, the store reads rasters in
+    batches: :meth:`index_range` of each shard whose index is not known yet, given
+    back to :meth:`set_index`, then :meth:`chunk_range` of each sample, whose bytes
+    :meth:`decode` decodes. A shard index or chunk that is missing, short or does
+    not decode raises :class:`DamagedStoreError` naming the shard.
     """
 
     def __init__(
@@ -115,59 +153,25 @@ class PartRasters:
         loc: Location,
         files: OpenFiles,
         prefix: str,
-        direct: bool,
+        meta: Mapping[str, Any] | None,
         zarr_array: Callable[[], Any],
-        shape: tuple[int, ...] | None = None,
     ):
         self._loc = loc
         self._files = files
         self._prefix = prefix
         self._zarr_array = zarr_array
         self._indices: dict[int, np.ndarray] = {}
-        self.shards: ShardedRaster | None = None
-        if direct:
-            where = f"{loc.url}: {prefix}/zarr.json"
-            try:
-                self.shards = ShardedRaster(loc.read_json(prefix + "/zarr.json"), prefix)
-            except Unsupported:
-                pass
-            except Exception as exc:
-                raise damaged(f"{where} is unreadable", exc) from exc
-            got = None if self.shards is None else (self.shards.n, *self.shards.item_shape)
-            if shape is not None and got is not None and tuple(got) != tuple(shape):
-                raise DamagedStoreError(
-                    f"{where}: shape {tuple(got)}, where the part and the root attributes "
-                    f"say {tuple(shape)}"
-                )
+        #: The direct decoder's layout (from ``meta``), or None: read through zarr.
+        self.shards = None if meta is None else ShardedRaster(meta, prefix)
 
-    def read(self, local: Sequence[int], out: np.ndarray) -> None:
-        """Decode samples ``local`` (indices within the part) into ``out[0..]``."""
-        shards = self.shards
-        if shards is None:
-            arr = self._zarr_array()
-            for k, j in enumerate(local):
-                try:
-                    out[k] = arr[j]
-                except Exception as exc:
-                    raise damaged(f"{self._where(j)} does not decode", exc) from exc
-            return
-        ranges = [self._chunk_range(j) for j in local]
-        for k, r in enumerate(ranges):
-            if r is None:
-                out[k] = shards.fill_value
-        wanted = [(k, r) for k, r in enumerate(ranges) if r is not None]
-        if self._loc.local:
-            for k, (key, offset, nbytes) in wanted:
-                self._decode(local[k], self._pread(key, nbytes, offset), out[k])
-        elif wanted:
-            paths = [self._loc.path(r[0]) for _, r in wanted]
-            starts = [r[1] for _, r in wanted]
-            ends = [r[1] + r[2] for _, r in wanted]
-            blobs = self._loc.fs.cat_ranges(paths, starts, ends)
-            for (k, _), blob in zip(wanted, blobs):
-                if isinstance(blob, BaseException):
-                    raise damaged(f"{self._where(local[k])} cannot be read", blob)
-                self._decode(local[k], bytes(blob), out[k])
+    def read_zarr(self, local: Sequence[int], out: np.ndarray) -> None:
+        """Samples ``local`` through zarr indexing (``direct`` off)."""
+        arr = self._zarr_array()
+        for k, j in enumerate(local):
+            try:
+                out[k] = arr[j]
+            except Exception as exc:
+                raise damaged(f"{self._where(j)} does not decode", exc) from exc
 
     def _where(self, j: int) -> str:
         """Where sample ``j`` lies, for messages: the store, the array, the shard."""
@@ -176,83 +180,85 @@ class PartRasters:
         shard = j // self.shards.per_shard
         return f"{self._loc.url}: {self.shards.shard_key(shard)} (sample {j})"
 
-    def _decode(self, j: int, blob: bytes, out: np.ndarray) -> None:
-        """Decode sample ``j``'s chunk ``blob`` into ``out``, or say where it failed."""
+    def decode(self, j: int, blob: bytes | None, out: np.ndarray) -> None:
+        """Decode sample ``j``'s chunk ``blob`` (None: empty, the fill value) into
+        ``out``, or say where it failed."""
         assert self.shards is not None
+        if blob is None:
+            out[...] = self.shards.fill_value
+            return
         try:
             self.shards.decode_into(blob, out)
         except Exception as exc:
             raise damaged(f"{self._where(j)} does not decode", exc) from exc
 
-    def _pread(self, key: str, nbytes: int, offset: int) -> bytes:
-        """``nbytes`` bytes of shard ``key`` at ``offset``, all of them or an error."""
-        try:
-            blob = self._files.pread(key, nbytes, offset)
-        except OSError as exc:
-            raise damaged(f"{self._loc.url}: {key} cannot be read", exc) from exc
-        if len(blob) != nbytes:
+    def _unreadable(self, where: str, key: str, exc: BaseException) -> DamagedStoreError:
+        """The error for shard file ``key`` that could not be read: missing, or ``exc``."""
+        if isinstance(exc, (FileNotFoundError, NotADirectoryError)):
+            part = self._prefix.split("/")[-2]
+            return DamagedStoreError(
+                f"{self._loc.url}: damaged: part {part}: "
+                f"{missing_file(self._prefix.rsplit('/', 1)[0], key.split('/', 2)[2])}; "
+                f"{part_repair(self._loc, part)}"
+            )
+        return damaged(f"{where} cannot be read", exc)
+
+    def checked(self, j: int, r: Range, blob: Any) -> bytes:
+        """``blob``, the bytes read for sample ``j``'s chunk ``r``, or the error that
+        says why they are not all there."""
+        if isinstance(blob, BaseException):
+            raise self._unreadable(self._where(j), r[0], blob)
+        if len(blob) != r[2]:
             raise DamagedStoreError(
-                f"{self._loc.url}: {key}: {len(blob)} bytes at offset {offset} where the "
-                f"shard index says {nbytes} (truncated shard)"
+                f"{self._loc.url}: {r[0]}: {len(blob)} bytes at offset {r[1]} where the "
+                f"shard index says {r[2]} (truncated shard)"
             )
         return blob
 
-    def read_chunk(self, j: int) -> bytes | None:
-        """The compressed inner chunk of sample ``j`` as stored (None where it is empty);
-        needs :attr:`shards`."""
-        if self.shards is None:
-            raise StoreError(f"{self._loc.url}: {self._prefix} has no direct chunk access")
-        r = self._chunk_range(j)
-        if r is None:
-            return None
-        key, offset, nbytes = r
-        if self._loc.local:
-            return self._pread(key, nbytes, offset)
-        try:
-            return bytes(self._loc.fs.cat_file(self._loc.path(key), offset, offset + nbytes))
-        except Exception as exc:
-            raise damaged(f"{self._where(j)} cannot be read", exc) from exc
+    def missing_indices(self, local: Sequence[int]) -> list[int]:
+        """The shards of samples ``local`` whose index is not read yet."""
+        assert self.shards is not None
+        per = self.shards.per_shard
+        return sorted({j // per for j in local} - set(self._indices))
 
-    def _chunk_range(self, j: int) -> tuple[str, int, int] | None:
-        """(shard key, offset, nbytes) of sample ``j``'s inner chunk; None if empty."""
+    def index_range(self, shard: int) -> Range:
+        """Where shard ``shard``'s index lies (its last, or first, bytes)."""
+        layout = self.shards
+        assert layout is not None
+        size = layout.index_size
+        return layout.shard_key(shard), (-size if layout.index_at_end else 0), size
+
+    def set_index(self, shard: int, blob: Any) -> None:
+        """Parse and keep shard ``shard``'s index from the bytes read at
+        :meth:`index_range` (or the error reading them raised)."""
+        assert self.shards is not None
+        where = f"{self._loc.url}: {self.shards.shard_key(shard)}"
+        if isinstance(blob, BaseException):
+            raise self._unreadable(where, self.shards.shard_key(shard), blob)
+        try:
+            self._indices[shard] = self.shards.parse_index(bytes(blob))
+        except Exception as exc:
+            raise damaged(f"{where}: its shard index is unreadable", exc) from exc
+
+    def chunk_range(self, j: int) -> Range | None:
+        """(shard key, offset, nbytes) of sample ``j``'s inner chunk; None if empty.
+        Its shard's index must be known (:meth:`set_index`)."""
         assert self.shards is not None
         shard, k = divmod(j, self.shards.per_shard)
-        try:
-            offset, nbytes = self._shard_index(shard)[k]
-        except Exception as exc:
-            raise damaged(f"{self._where(j)}: its shard index is unreadable", exc) from exc
+        offset, nbytes = self._indices[shard][k]
         if offset == MAX_U64 and nbytes == MAX_U64:
             return None
         return self.shards.shard_key(shard), int(offset), int(nbytes)
 
-    def _shard_index(self, shard: int) -> np.ndarray:
-        """The parsed index of shard ``shard`` (read once, then cached)."""
-        idx = self._indices.get(shard)
-        if idx is not None:
-            return idx
-        layout = self.shards
-        assert layout is not None
-        key, size = layout.shard_key(shard), layout.index_size
-        if self._loc.local:
-            blob = self._files.pread(key, size, -size if layout.index_at_end else 0)
-        else:
-            path = self._loc.path(key)
-            if layout.index_at_end:
-                blob = self._loc.fs.cat_file(path, start=-size)
-            else:
-                blob = self._loc.fs.cat_file(path, start=0, end=size)
-        idx = layout.parse_index(bytes(blob))
-        self._indices[shard] = idx
-        return idx
-
 
 class PartReader:
-    """One committed part, read: its arrays, its small fields (read whole on first use
-    and cached), blocks of its sharded per-scene arrays, and its :attr:`rasters`.
+    """One committed part, read: its small fields (the two record objects, fetched
+    with the part's commit marker on first use and cached), blocks of its sharded
+    per-scene ground truth, and its :attr:`rasters`.
 
-    ``shard_samples`` (the root's) and ``raster_shape`` (C, H, W) say which files and
-    shapes the part must have; with ``check_files`` the first read checks that its
-    files are present (:func:`~rasterkit.store.checks.check_part_files`).
+    ``raster_meta`` is the ``zarr.json`` its raster array has (the reader derives it
+    from the root attributes, so reading a raster costs no metadata request); with
+    ``direct`` off, rasters are read through zarr from the array on storage.
     """
 
     def __init__(
@@ -261,93 +267,143 @@ class PartReader:
         files: OpenFiles,
         info: PartInfo,
         direct: bool,
-        shard_samples: int,
-        raster_shape: tuple[int, int, int] | None = None,
-        *,
-        check_files: bool = True,
+        raster_meta: dict[str, Any],
+        dims: dict[str, int],
     ):
         self.info = info
         self._loc = loc
         self._files = files
         self._direct = direct
-        self._shard_samples = shard_samples
-        self._raster_shape = raster_shape
-        self._unchecked = check_files
+        self._raster_meta = raster_meta
+        self._dims = dims
         self._prefix = f"{PARTS_GROUP}/{info.name}"
         self._zstore: Any = None
-        self._arrays: dict[str, Any] = {}
         self._fields: dict[str, np.ndarray] | None = None
         self._scenes: dict[str, np.ndarray] | None = None
         self._rasters: PartRasters | None = None
+        #: Samples per raster shard (the raster array's chunk grid).
+        self._shard_samples = int(raster_meta["chunk_grid"]["configuration"]["chunk_shape"][0])
+        self._present: set[str] = set()  # arrays whose chunks are known to be there
 
     @property
     def url(self) -> str:
         """The store's path or URL."""
         return self._loc.url
 
-    def _check_files(self) -> None:
-        """Check once that the part's files are all there (before anything is read)."""
-        if self._unchecked:
-            check_part_files(self._loc, self.info, self._shard_samples)
-            self._unchecked = False
+    @property
+    def loaded(self) -> bool:
+        """Whether the small fields are read."""
+        return self._fields is not None
 
-    def _length(self, name: str) -> int:
-        """The length array ``name`` must have: the part's samples or scenes."""
-        level = SCHEMA[name].level
+    def first_keys(self) -> list[str]:
+        """The store keys a first read fetches (at once): the commit marker and the
+        record chunks of the small fields (none for an empty level)."""
+        keys = [part_meta_key(self.info.name)]
+        for level, (array, _names) in RECORD_ARRAYS.items():
+            if self._length(level):
+                keys.append(f"{self._prefix}/{array}/{chunk_keys(array, 1)[0]}")
+        return keys
+
+    def _length(self, level: str) -> int:
+        """The part's samples or scenes."""
         return self.info.n_samples if level == "sample" else self.info.n_scenes
+
+    def load(self, blobs: Mapping[str, bytes | BaseException] | None = None) -> None:
+        """Read the small fields from ``blobs`` (the :meth:`first_keys`, as fetched by
+        the store for several parts at once) or from storage. The commit marker must
+        say complete, with the counts the root recorded; :class:`DamagedStoreError`
+        names what is missing, other or does not decode."""
+        if self._fields is not None:
+            return
+        if blobs is None:
+            blobs = self._loc.read_many(self.first_keys())
+        meta = check_marker(self._loc, self.info, blobs[part_meta_key(self.info.name)])
+        layouts = meta.get("records") or {}
+        out: dict[str, dict[str, np.ndarray]] = {}
+        for level, (array, names) in RECORD_ARRAYS.items():
+            where = f"{self._loc.url}: {self._prefix}/{array}"
+            try:
+                dtype = layout_dtype(layouts.get(array), level, self._dims)
+            except ValueError as exc:
+                raise DamagedStoreError(f"{where}: the part's zarr.json: {exc}") from None
+            n = self._length(level)
+            if not n:
+                out[level] = {k: v[:0] for k, v in unpack_records(b"", dtype).items()}
+                continue
+            key = f"{self._prefix}/{array}/{chunk_keys(array, 1)[0]}"
+            blob = blobs.get(key, FileNotFoundError(key))
+            if isinstance(blob, (FileNotFoundError, NotADirectoryError)):
+                raise DamagedStoreError(
+                    f"{self._loc.url}: damaged: part {self.info.name}: "
+                    f"{missing_file(self._prefix, f'{array}/{chunk_keys(array, 1)[0]}')}; "
+                    f"{part_repair(self._loc, self.info.name)}"
+                )
+            if isinstance(blob, BaseException):
+                raise damaged(f"{where} cannot be read", blob)
+            try:
+                raw = SMALL_DECODER.decode(blob)
+                fields = unpack_records(raw, dtype)
+                if len(fields[names[0]]) != n:
+                    raise ValueError(f"{len(fields[names[0]])} records where the part has {n}")
+            except Exception as exc:
+                raise damaged(f"{where} does not decode", exc) from exc
+            out[level] = fields
+        self._scenes = out["scene"]
+        self._fields = out["sample"]
 
     @property
     def rasters(self) -> PartRasters:
-        """The part's raster reader (its metadata read on first use)."""
+        """The part's raster reader (no request: its layout comes from the root)."""
         if self._rasters is None:
-            self._check_files()
-            shape = None
-            if self._raster_shape is not None:
-                shape = (self.info.n_samples, *self._raster_shape)
+            meta = {
+                **self._raster_meta,
+                "shape": [self.info.n_samples, *self._raster_meta["shape"][1:]],
+            }
             self._rasters = PartRasters(
                 self._loc,
                 self._files,
                 f"{self._prefix}/raster",
-                self._direct,
+                meta if self._direct else None,
                 lambda: self.array("raster"),
-                shape,
             )
         return self._rasters
 
     def array(self, name: str) -> Any:
-        """The part's zarr array ``name`` (opened once; its length checked)."""
-        arr = self._arrays.get(name)
-        if arr is None:
-            self._check_files()
-            where = f"{self._loc.url}: {self._prefix}/{name}"
-            if self._zstore is None:
-                self._zstore = self._loc.zarr_store(read_only=True)
-            try:
-                arr = zarr.open_array(self._zstore, path=f"{self._prefix}/{name}", mode="r")
-            except Exception as exc:
-                raise damaged(f"{where}/zarr.json is unreadable", exc) from exc
-            want = self._length(name)
-            if not arr.shape or arr.shape[0] != want:
+        """The part's zarr array ``name`` (the raster, or a sharded ground-truth array),
+        its length checked and, on first use, the presence of its chunks (zarr would
+        read a lost chunk as its fill value)."""
+        if name not in self._present:
+            keys = [
+                f"{name}/{c}"
+                for c in chunk_keys(name, self._length(PART_ARRAYS[name][0]), self._shard_samples)
+            ]
+            missing = [k for k in keys if not self._loc.exists(f"{self._prefix}/{k}")]
+            if missing:
                 raise DamagedStoreError(
-                    f"{where}: shape {arr.shape}, where the part's zarr.json says {want} "
-                    f"{SCHEMA[name].level}s"
+                    f"{self._loc.url}: damaged: part {self.info.name}: "
+                    + "; ".join(missing_file(self._prefix, k) for k in missing[:5])
+                    + f"; {part_repair(self._loc, self.info.name)}"
                 )
-            self._arrays[name] = arr
-        return arr
-
-    def read(self, name: str, selection: Any = Ellipsis) -> np.ndarray:
-        """``array(name)[selection]`` as numpy; :class:`DamagedStoreError` naming the
-        array and part if it does not decode."""
-        arr = self.array(name)
+            self._present.add(name)
+        where = f"{self._loc.url}: {self._prefix}/{name}"
+        if self._zstore is None:
+            self._zstore = self._loc.zarr_store(read_only=True)
         try:
-            return np.asarray(arr[selection])
+            arr = zarr.open_array(self._zstore, path=f"{self._prefix}/{name}", mode="r")
         except Exception as exc:
-            raise damaged(f"{self._loc.url}: {self._prefix}/{name} does not decode", exc) from exc
+            raise damaged(f"{where}/zarr.json is unreadable", exc) from exc
+        want = self._length(PART_ARRAYS[name][0])
+        if not arr.shape or arr.shape[0] != want:
+            raise DamagedStoreError(
+                f"{where}: shape {arr.shape}, where the part's zarr.json says {want} "
+                f"{PART_ARRAYS[name][0]}s"
+            )
+        return arr
 
     def fields(self) -> dict[str, np.ndarray]:
         """Every per-sample field but the raster, over the part."""
-        if self._fields is None:
-            self._fields = {k: self.read(k) for k in SMALL_SAMPLE_FIELDS}
+        self.load()
+        assert self._fields is not None
         return self._fields
 
     def share_fields(self, fields: dict[str, np.ndarray]) -> None:
@@ -356,19 +412,21 @@ class PartReader:
         self._fields = fields
 
     def scenes(self) -> dict[str, np.ndarray]:
-        """The per-scene fields stored as one chunk (all but the sharded ground truth),
-        strings as a numpy ``str`` array."""
-        if self._scenes is None:
-            scenes = {}
-            for k in SMALL_SCENE_FIELDS:
-                v = self.read(k)
-                if SCHEMA[k].dtype == "str":
-                    v = np.array(v.tolist(), dtype=str) if v.size else np.zeros((0,), dtype="U1")
-                scenes[k] = v
-            self._scenes = scenes
+        """The small per-scene fields (all but the sharded ground truth), strings as a
+        numpy ``str`` array."""
+        self.load()
+        assert self._scenes is not None
         return self._scenes
 
     def scene_block(self, start: int, stop: int) -> dict[str, np.ndarray]:
         """Scenes ``start:stop`` of the sharded per-scene arrays (``gt_trajectory``,
-        ``gt_valid``)."""
-        return {k: self.read(k, slice(start, stop)) for k in SHARDED_SCENE_FIELDS}
+        ``gt_valid``), read through zarr (:meth:`array`)."""
+        out = {}
+        for k in SHARDED_SCENE_FIELDS:
+            try:
+                out[k] = np.asarray(self.array(k)[start:stop])
+            except DamagedStoreError:
+                raise
+            except Exception as exc:
+                raise damaged(f"{self._loc.url}: {self._prefix}/{k} does not decode", exc) from exc
+        return out

@@ -16,13 +16,13 @@ from __future__ import annotations
 import copy
 import os
 from collections import OrderedDict
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from typing import Any
 
 import numpy as np
 
 from rasterkit.errors import StoreError
-from rasterkit.store.checks import check_parts
+from rasterkit.store.checks import open_parts
 from rasterkit.store.format import (
     DEFAULT_SHARD_SAMPLES,
     N_AGENT_SLOTS,
@@ -30,12 +30,12 @@ from rasterkit.store.format import (
     SCHEMA,
     SMALL_SAMPLE_FIELDS,
     PartInfo,
-    committed_parts,
     part_meta_key,
+    raster_meta,
     read_root_attrs,
 )
 from rasterkit.store.location import Location
-from rasterkit.store.parts import OpenFiles, PartReader
+from rasterkit.store.parts import OpenFiles, PartReader, read_ranges
 
 __all__ = ["CompressedRasters", "Store", "open_store"]
 
@@ -61,13 +61,13 @@ class Store:
 
     _FD_CACHE_SIZE = 64
     _SCENE_CACHE_SIZE = 8
+    #: Parts whose small fields are fetched in one batch (bounds memory in flight).
+    _LOAD_BATCH = 256
 
     def __init__(self, path_or_url: str | os.PathLike[str], *, fast: bool = True):
         self._loc = Location(path_or_url)
         self._attrs = read_root_attrs(self._loc)
-        parts = committed_parts(self._loc)
-        check_parts(self._loc, self._attrs, parts)
-        self._init(parts, fast)
+        self._init(open_parts(self._loc, self._attrs), fast)
 
     def _init(self, parts: list[PartInfo], fast: bool) -> None:
         self._parts = parts
@@ -79,6 +79,8 @@ class Store:
         self._scene_starts = np.concatenate([[0], np.cumsum(scene_sizes)]).astype(np.int64)
         self._len = int(self._starts[-1])
         self._shape = self.raster_shape
+        shard = int(self._attrs.get("shard_samples", DEFAULT_SHARD_SAMPLES))
+        self._raster_meta = raster_meta(0, self._dims(), shard, self._attrs["raster_codec"])
         self._reset_handles()
 
     def _reset_handles(self) -> None:
@@ -219,15 +221,20 @@ class Store:
         reader = self._readers.get(p)
         if reader is None:
             reader = PartReader(
-                self._loc,
-                self._fds,
-                self._parts[p],
-                self._fast,
-                int(self._attrs.get("shard_samples", DEFAULT_SHARD_SAMPLES)),
-                self._shape,
+                self._loc, self._fds, self._parts[p], self._fast, self._raster_meta, self._dims()
             )
             self._readers[p] = reader
         return reader
+
+    def _load(self, ps: Iterable[int]) -> None:
+        """Read the small fields of parts ``ps`` that are not read yet, in one batch
+        (one concurrent ``cat`` on fsspec: a first touch costs one round trip)."""
+        todo = [self._part(p) for p in ps if not self._part(p).loaded]
+        for k in range(0, len(todo), self._LOAD_BATCH):
+            batch = todo[k : k + self._LOAD_BATCH]
+            blobs = self._loc.read_many([key for part in batch for key in part.first_keys()])
+            for part in batch:
+                part.load(blobs)
 
     # -- small fields
 
@@ -238,6 +245,7 @@ class Store:
         :attr:`parts`) and ``global_scene_index``. For metadata-only passes."""
         self._check_pid()
         if self._sample_fields is None:
+            self._load(range(len(self._parts)))
             per_part = [self._part(p).fields() for p in range(len(self._parts))]
             out: dict[str, np.ndarray] = {}
             for k in SMALL_SAMPLE_FIELDS:
@@ -267,25 +275,62 @@ class Store:
 
     def get_raster(self, index: int, out: np.ndarray | None = None) -> np.ndarray:
         """The raster (C, H, W) uint8 of sample ``index``, decoded into ``out`` if given."""
-        p, j = self._locate(self._norm(index))
         if out is None:
             out = np.empty(self.raster_shape, dtype=np.uint8)
-        self._part(p).rasters.read([j], out[None])
+        self.get_rasters([index], out[None])
+        return out
+
+    def get_rasters(self, indices: Sequence[int], out: np.ndarray | None = None) -> np.ndarray:
+        """The rasters (B, C, H, W) uint8 of samples ``indices``, decoded into ``out`` if
+        given. Their bytes are read at once (:meth:`read_chunks`)."""
+        if out is None:
+            out = np.empty((len(indices), *self.raster_shape), dtype=np.uint8)
+        located = [self._locate(self._norm(i)) for i in indices]
+        if not self._fast:
+            for k, (p, j) in enumerate(located):
+                self._part(p).rasters.read_zarr([j], out[k : k + 1])
+            return out
+        for k, (blob, (p, j)) in enumerate(zip(self._read_chunks(located), located)):
+            self._part(p).rasters.decode(j, blob, out[k])
+        return out
+
+    def read_chunks(self, indices: Sequence[int]) -> list[bytes | None]:
+        """The compressed inner chunks of samples ``indices`` as stored (None for an
+        empty chunk). The shard indices not yet known are read first, then every
+        chunk, each step in one batch (local: positional reads; fsspec: one
+        concurrent ``cat_ranges``), so a batch costs about one round trip."""
+        return self._read_chunks([self._locate(self._norm(i)) for i in indices])
+
+    def _read_chunks(self, located: Sequence[tuple[int, int]]) -> list[bytes | None]:
+        """:meth:`read_chunks` of (part number, index in the part) pairs."""
+        self._check_pid()
+        by_part: dict[int, list[int]] = {}
+        for p, j in located:
+            by_part.setdefault(p, []).append(j)
+        rasters = {p: self._part(p).rasters for p in by_part}
+        if any(r.shards is None for r in rasters.values()):
+            raise StoreError(f"{self.url}: rasters opened with fast=False have no chunk access")
+        need = [(p, s) for p, local in by_part.items() for s in rasters[p].missing_indices(local)]
+        blobs = read_ranges(self._loc, self._fds, [rasters[p].index_range(s) for p, s in need])
+        for (p, s), blob in zip(need, blobs):
+            rasters[p].set_index(s, blob)
+        ranges = [rasters[p].chunk_range(j) for p, j in located]
+        wanted = [k for k, r in enumerate(ranges) if r is not None]
+        out: list[bytes | None] = [None] * len(located)
+        blobs = read_ranges(self._loc, self._fds, [ranges[k] for k in wanted])  # type: ignore[misc]
+        for k, blob in zip(wanted, blobs):
+            p, j = located[k]
+            out[k] = rasters[p].checked(j, ranges[k], blob)  # type: ignore[arg-type]
         return out
 
     def compressed_rasters(self) -> CompressedRasters | None:
         """The rasters as stored, one compressed chunk per sample, for loaders that
         read them in one place and decode them in another (:class:`CompressedRasters`).
 
-        None where the direct shard decoder does not read every part (``fast=False``,
-        a codec chain or chunking it does not handle, parts whose chunks decode
-        differently) or the store has no parts: read with :meth:`get_raster` then.
+        None where rasters are read through zarr (``fast=False``) or the store has no
+        parts: read with :meth:`get_raster` then.
         """
-        formats = set()
-        for p in range(len(self._parts)):
-            shards = self._part(p).rasters.shards
-            formats.add(None if shards is None else shards.chunk_format)
-        if len(formats) != 1 or None in formats:
+        if not self._fast or not self._parts:
             return None
         return CompressedRasters(self)
 
@@ -297,9 +342,8 @@ class Store:
         i = self._norm(index)
         p, j = self._locate(i)
         part = self._part(p)
-        raster = np.empty(self._shape, dtype=np.uint8)
-        part.rasters.read([j], raster[None])
-        fields = part.fields()
+        fields = part.fields()  # first: it checks the part's commit marker
+        raster = self.get_raster(i)
         out: dict[str, Any] = {"raster": raster}
         for k, kind in _FIELD_KINDS:
             v = fields[k][j]
@@ -319,20 +363,18 @@ class Store:
         b = idx.shape[0]
         raster = np.empty((b, *self.raster_shape), dtype=np.uint8)
         part_of = np.searchsorted(self._starts, idx, side="right") - 1
+        self._load(np.unique(part_of).tolist())
+        self.get_rasters(idx.tolist(), raster)
         per_field: dict[str, list[np.ndarray]] = {k: [] for k in SMALL_SAMPLE_FIELDS}
         order = []
         scenario = np.empty(b, dtype=object)
         for p in np.unique(part_of).tolist():
             where = np.nonzero(part_of == p)[0]
             local = (idx[where] - self._starts[p]).astype(np.int64)
-            part = self._part(p)
-            block = np.empty((len(where), *self.raster_shape), dtype=np.uint8)
-            part.rasters.read(local.tolist(), block)
-            raster[where] = block
-            fields = part.fields()
+            fields = self._part(p).fields()
             for k in SMALL_SAMPLE_FIELDS:
                 per_field[k].append(fields[k][local])
-            scenario[where] = part.scenes()["scenario_id"][fields["scene_index"][local]]
+            scenario[where] = self._part(p).scenes()["scenario_id"][fields["scene_index"][local]]
             order.append(where)
         inverse = np.empty(b, dtype=np.int64)
         if order:
@@ -455,9 +497,12 @@ class CompressedRasters:
     def read(self, index: int) -> bytes | None:
         """The compressed chunk of sample ``index`` (negative counts from the end);
         None where the chunk is empty (it decodes to the array's fill value)."""
-        store = self._store
-        p, j = store._locate(store._norm(index))
-        return store._part(p).rasters.read_chunk(j)
+        return self._store.read_chunks([index])[0]
+
+    def read_many(self, indices: Sequence[int]) -> list[bytes | None]:
+        """The chunks of samples ``indices``, read at once (see
+        :meth:`Store.read_chunks`)."""
+        return self._store.read_chunks(indices)
 
     def decode(self, blob: bytes | None, out: np.ndarray) -> None:
         """Decode a chunk from :meth:`read` into ``out``, a (C, H, W) uint8 array."""

@@ -32,8 +32,11 @@ class Unsupported(Exception):
 
 def make_decoder(
     codecs: list[Mapping[str, Any]],
-) -> tuple[Callable[[bytes, np.ndarray], Any], bool]:
-    """(decode(src, out), has_crc32c) for a sharding codec's inner codec list."""
+) -> tuple[Callable[[bytes, np.ndarray], Any], Callable[[bytes], int | None], bool]:
+    """(decode(src, out), decoded_size(src), has_crc32c) for a sharding codec's inner
+    codec list; ``decoded_size`` reads the size a chunk decodes to from its header
+    (None where the codec does not say), so that a chunk is never decoded into a
+    buffer of another size without a word."""
     if not codecs or codecs[0].get("name") != "bytes":
         raise Unsupported("inner codecs do not start with bytes")
     rest = list(codecs[1:])
@@ -46,18 +49,33 @@ def make_decoder(
         def copy_into(src: bytes, out: np.ndarray) -> None:
             out.reshape(-1)[:] = np.frombuffer(src, dtype=np.uint8)
 
-        return copy_into, crc
+        return copy_into, len, crc
     if len(rest) > 1:
         raise Unsupported("more than one bytes-to-bytes codec")
     name = rest[0].get("name")
     if name == "zstd":
-        return numcodecs.zstd.decompress, crc
+        return numcodecs.zstd.decompress, zstd_content_size, crc
     if name == "blosc":
-        return numcodecs.blosc.decompress, crc
+        return numcodecs.blosc.decompress, lambda src: numcodecs.blosc.cbuffer_sizes(src)[0], crc
     if name == "gzip":
         gz = numcodecs.GZip()
-        return (lambda src, out: gz.decode(src, out=out)), crc
+        return (lambda src, out: gz.decode(src, out=out)), lambda src: None, crc
     raise Unsupported(f"codec {name!r}")
+
+
+def zstd_content_size(frame: bytes) -> int | None:
+    """The decompressed size a zstd frame header states (RFC 8878, 3.1.1.1), or None
+    where the frame does not say (or is not a zstd frame: decoding then fails)."""
+    if len(frame) < 6 or frame[:4] != b"\x28\xb5\x2f\xfd":
+        return None
+    descriptor = frame[4]
+    fcs_flag, single_segment, dict_flag = descriptor >> 6, (descriptor >> 5) & 1, descriptor & 3
+    size = (1 if single_segment else 0, 2, 4, 8)[fcs_flag]
+    if not size:
+        return None
+    start = 5 + (0 if single_segment else 1) + (0, 1, 2, 4)[dict_flag]
+    value = int.from_bytes(frame[start : start + size], "little")
+    return value + 256 if size == 2 else value
 
 
 class ShardedRaster:
@@ -92,7 +110,7 @@ class ShardedRaster:
         self.per_shard = shard_shape[0]
         self.index_size = 16 * self.per_shard + (4 if self.index_crc else 0)
         inner_codecs = list(cfg.get("codecs", []))
-        self.decode, self.chunk_crc = make_decoder(inner_codecs)
+        self.decode, self.decoded_size, self.chunk_crc = make_decoder(inner_codecs)
         self.n = shape[0]
         self.item_shape = tuple(shape[1:])
         self.fill_value = int(meta.get("fill_value") or 0)
@@ -109,7 +127,9 @@ class ShardedRaster:
         """The (per_shard, 2) little-endian uint64 (offset, nbytes) table of a shard
         index, its checksum verified."""
         if len(blob) != self.index_size:
-            raise StoreError(f"shard index of {len(blob)} bytes, expected {self.index_size}")
+            raise StoreError(
+                f"shard index of {len(blob)} bytes, expected {self.index_size} (truncated shard)"
+            )
         body = blob[: 16 * self.per_shard]
         if self.index_crc:
             stored = int.from_bytes(blob[-4:], "little")
@@ -124,6 +144,13 @@ class ShardedRaster:
             if google_crc32c.value(blob[:-4]) != int.from_bytes(blob[-4:], "little"):
                 raise StoreError("raster chunk checksum mismatch (corrupt shard)")
             blob = blob[:-4]
+        size = self.decoded_size(blob)
+        if size is not None and size != out.nbytes:
+            raise StoreError(
+                f"raster chunk decodes to {size} bytes where a raster of "
+                f"{'x'.join(map(str, self.item_shape))} has {out.nbytes} (the root's "
+                "raster_shape disagrees with the stored chunks)"
+            )
         try:
             self.decode(blob, out)
         except Exception as exc:  # numcodecs says RuntimeError or ValueError

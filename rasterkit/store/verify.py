@@ -11,18 +11,14 @@ crc32c of every other file of the part (the raster shards, each array's
 
 Keys are relative to the part's directory, values ``"<size in bytes> <crc32c as 8
 lowercase hex digits>"`` (the Castagnoli CRC that zarr's ``crc32c`` codec uses). One
-string per file keeps the part's ``zarr.json`` small: open parses every part's (a
-40-file manifest adds ~1.9 KB and ~10 us of parsing; ``[size, crc]`` lists double
-both). The part's own ``zarr.json`` cannot list itself: its content is checked by
-the commit rule and the open check instead (:mod:`rasterkit.store.checks`).
+string per file keeps the part's ``zarr.json`` small (a part's first read parses
+it). The part's own ``zarr.json`` cannot list itself: its content is checked by the
+commit rule and the first-read check instead (:mod:`rasterkit.store.checks`).
 
-**Verify.** :func:`verify_store` applies the open check (committed parts against the
-root attributes), then reads every file of every committed part: present, of the
-recorded size, with the recorded crc32c. Parts written before the manifest existed
-are checked for presence (of the files the writer writes, see
-:func:`~rasterkit.store.checks.expected_files`) and decodability (every array read,
-every raster decoded) only; the report says which. One listing per part, then one
-read per file (batched on fsspec).
+**Verify.** :func:`verify_store` compares the committed parts on storage with the
+root attributes, then reads every file of every committed part: present, of the
+recorded size, with the recorded crc32c, and each array's ``zarr.json`` against the
+part's counts. One listing per part, then one read per file (batched on fsspec).
 """
 
 from __future__ import annotations
@@ -33,7 +29,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import google_crc32c
-import numpy as np
 
 from rasterkit.errors import StoreError
 from rasterkit.store.checks import (
@@ -48,15 +43,14 @@ from rasterkit.store.checks import (
 from rasterkit.store.format import (
     COMPLETE_KEY,
     DEFAULT_SHARD_SAMPLES,
+    PART_ARRAYS,
     PARTS_GROUP,
-    SCHEMA,
     PartInfo,
     committed_parts,
     part_meta_key,
     read_root_attrs,
 )
 from rasterkit.store.location import Location
-from rasterkit.store.parts import OpenFiles, PartReader
 
 __all__ = [
     "CHECKSUM",
@@ -128,7 +122,7 @@ class Finding:
 class VerifyReport:
     """What :func:`verify_store` found. ``problems`` make the store damaged; ``notes``
     (leftover temporary parts, unexpected files, the state of an unfinished store)
-    do not. ``unchecksummed`` are the parts without a manifest."""
+    do not."""
 
     url: str
     finalized: bool = False
@@ -136,7 +130,6 @@ class VerifyReport:
     samples: int = 0
     files: int = 0
     nbytes: int = 0
-    unchecksummed: list[str] = field(default_factory=list)
     problems: list[Finding] = field(default_factory=list)
     notes: list[Finding] = field(default_factory=list)
 
@@ -160,11 +153,7 @@ class VerifyReport:
             f"{counted(self.parts, 'part')}, {counted(self.samples, 'sample')}, "
             f"{counted(self.files, 'file')} ({self.nbytes / 1e6:.1f} MB) checked"
         )
-        if self.unchecksummed:
-            n = len(self.unchecksummed)
-            how = f"{n} of them predate checksums: presence and decoding only"
-        else:
-            how = f"{CHECKSUM} of every file"
+        how = f"{CHECKSUM} of every file"
         state = "" if self.finalized else "; not finalized"
         if self.ok:
             return f"{self.url}: OK: {checked}; {how}{state}"
@@ -182,14 +171,6 @@ class VerifyReport:
         """Every problem, then every note (``note: ...``), then :meth:`summary`."""
         out = [str(p) for p in self.problems]
         out += [f"note: {n}" for n in self.notes]
-        if self.unchecksummed:
-            names = ", ".join(self.unchecksummed[:10])
-            n_more = len(self.unchecksummed) - 10
-            more = f" and {n_more} more" if n_more > 0 else ""
-            out.append(
-                f"note: parts {names}{more} were written before checksums were recorded: "
-                "presence and decodability checked only"
-            )
         out.append(self.summary())
         return out
 
@@ -203,7 +184,6 @@ class VerifyReport:
             "samples": self.samples,
             "files": self.files,
             "bytes": self.nbytes,
-            "unchecksummed_parts": list(self.unchecksummed),
             "problems": [{"key": p.key, "message": p.message} for p in self.problems],
             "notes": [{"key": n.key, "message": n.message} for n in self.notes],
         }
@@ -215,12 +195,11 @@ class VerifyReport:
 @dataclass
 class _PartPlan:
     """What to check of one committed part: its files (key within the part -> (size,
-    crc32c) from the manifest, or (size on storage, None) without one)."""
+    crc32c) from the manifest)."""
 
     info: PartInfo
     prefix: str
-    files: dict[str, tuple[int, str | None]]
-    checksummed: bool
+    files: dict[str, tuple[int, str]]
 
     @property
     def nbytes(self) -> int:
@@ -255,10 +234,7 @@ def verify_store(url: str, *, progress: Progress | None = None) -> VerifyReport:
         report.parts += 1
         report.samples += plan.info.n_samples
         report.files += len(plan.files)
-        if plan.checksummed:
-            done = _check_checksums(loc, plan, attrs, report, progress, done, total)
-        else:
-            done = _check_decoding(loc, plan, attrs, report, progress, done, total)
+        done = _check_checksums(loc, plan, attrs, report, progress, done, total)
     report.nbytes = done
     return report
 
@@ -301,27 +277,26 @@ def _plan_part(
     prefix = f"{PARTS_GROUP}/{info.name}"
     present = loc.file_sizes(prefix)
     expected = expected_files(info, shard_samples)
-    manifest = None
+    manifest: dict[str, tuple[int, str]] = {}
     try:
         part_attrs = loc.read_json(part_meta_key(info.name)).get("attributes") or {}
-        manifest = read_manifest(part_attrs)
+        found = read_manifest(part_attrs)
+        if found is None:
+            raise ValueError("missing (every part of this format has one)")
+        manifest = found
     except (OSError, ValueError, AttributeError) as exc:
         report.problems.append(Finding(f"{prefix}/zarr.json", f"its manifest: {exc}"))
-    if manifest is None:
-        report.unchecksummed.append(info.name)
-        listed: dict[str, tuple[int, str | None]] = {k: (present.get(k, 0), None) for k in expected}
-    else:
-        listed = dict(manifest)
-        for key in expected:
-            if key not in manifest:
-                report.problems.append(Finding(f"{prefix}/{key}", "not in the part's manifest"))
+    listed = dict(manifest)
+    for key in expected:
+        if manifest and key not in manifest:
+            report.problems.append(Finding(f"{prefix}/{key}", "not in the part's manifest"))
     for key in listed:
         if key not in present:
             report.problems.append(Finding(f"{prefix}/{key}", _missing(key)))
     for key in sorted(set(present) - set(listed) - {"zarr.json", COMPLETE_KEY}):
         report.notes.append(Finding(f"{prefix}/{key}", "unexpected file (rasterkit ignores it)"))
     files = {k: v for k, v in listed.items() if k in present}
-    return _PartPlan(info, prefix, files, manifest is not None)
+    return _PartPlan(info, prefix, files)
 
 
 def _missing(key: str) -> str:
@@ -392,77 +367,24 @@ def _read_files(
 def _check_array_meta(
     plan: _PartPlan, key: str, blob: bytes, attrs: Mapping[str, Any], report: VerifyReport
 ) -> None:
-    """An array's ``zarr.json`` against the schema, the part's counts and, for the
-    raster, the root's ``raster_shape``."""
+    """An array's ``zarr.json`` against the part's counts and, for the raster, the
+    root's ``raster_shape``."""
     name = key.split("/", 1)[0]
-    spec = SCHEMA.get(name)
-    if spec is None:
+    if name not in PART_ARRAYS:
         return
+    level = PART_ARRAYS[name][0]
     try:
         shape = [int(v) for v in json.loads(blob)["shape"]]
     except (ValueError, KeyError, TypeError) as exc:
         report.problems.append(Finding(f"{plan.prefix}/{key}", f"unreadable ({exc})"))
         return
-    n = plan.info.n_samples if spec.level == "sample" else plan.info.n_scenes
+    n = plan.info.n_samples if level == "sample" else plan.info.n_scenes
     want = [n, *attrs.get("raster_shape", [])] if name == "raster" else None
     if (want is not None and shape != want) or not shape or shape[0] != n:
         report.problems.append(
             Finding(
                 f"{plan.prefix}/{key}",
-                f"shape {shape}, where the part records {n} {spec.level}s"
+                f"shape {shape}, where the part records {n} {level}s"
                 + (f" and the root a raster shape of {attrs.get('raster_shape')}" if want else ""),
             )
         )
-
-
-def _check_decoding(
-    loc: Location,
-    plan: _PartPlan,
-    attrs: Mapping[str, Any],
-    report: VerifyReport,
-    progress: Progress | None,
-    done: int,
-    total: int,
-) -> int:
-    """A part without a manifest: read every array whose files are all present and
-    decode every raster. Returns bytes checked so far."""
-    c, h, w = (int(v) for v in attrs["raster_shape"])
-    shard_samples = int(attrs.get("shard_samples", DEFAULT_SHARD_SAMPLES))
-    files = OpenFiles(loc, 8)
-    reader = PartReader(loc, files, plan.info, True, shard_samples, (c, h, w), check_files=False)
-    expected = expected_files(plan.info, shard_samples)
-    try:
-        for name in SCHEMA:
-            own = [k for k in expected if k.split("/", 1)[0] == name]
-            if any(k not in plan.files for k in own):
-                continue  # a missing file, reported already
-            error = _decode_array(reader, name, plan.info, (c, h, w))
-            if error is not None:
-                report.problems.append(Finding(f"{plan.prefix}/{name}", error))
-            done += sum(plan.files[k][0] for k in own)
-            if progress is not None:
-                progress(done, total)
-    finally:
-        files.close()
-    return done
-
-
-def _decode_array(
-    reader: PartReader, name: str, info: PartInfo, raster_shape: tuple[int, int, int]
-) -> str | None:
-    """Read all of array ``name`` of a part; the error in words (without the store's
-    URL), or None."""
-    try:
-        if name == "raster":
-            out = np.empty((1, *raster_shape), dtype=np.uint8)
-            rasters = reader.rasters
-            for j in range(info.n_samples):
-                rasters.read([j], out)
-        elif SCHEMA[name].level == "scene":
-            for a in range(0, info.n_scenes, _SCENE_BATCH):
-                reader.read(name, slice(a, min(a + _SCENE_BATCH, info.n_scenes)))
-        else:
-            reader.read(name)
-    except StoreError as exc:
-        return f"unreadable: {str(exc).removeprefix(reader.url + ': ')}"
-    return None

@@ -38,6 +38,8 @@ from rasterkit.store.format import (
     N_AGENT_SLOTS,
     PART_NAME_RE,
     PARTS_GROUP,
+    RECORD_ARRAYS,
+    RECORD_DESCRIPTION,
     SCENE_CHUNK,
     SCENE_FIELDS,
     SCHEMA,
@@ -48,8 +50,11 @@ from rasterkit.store.format import (
     chunk_encoder,
     committed_part,
     committed_parts,
+    pack_records,
     part_meta_key,
+    raster_array,
     read_root_attrs,
+    record_layout,
     resolve_codec,
     validate_fields,
     zarr_compressors,
@@ -80,10 +85,16 @@ def _jsonable(value: Any, what: str) -> Any:
         raise StoreError(f"{what} must be JSON-serialisable: {exc}") from exc
 
 
+def group_meta(attrs: Mapping[str, Any]) -> bytes:
+    """The ``zarr.json`` of a zarr v3 group with ``attrs``, as zarr-python writes it."""
+    doc = {"attributes": _jsonable(dict(attrs), "group attributes"), "zarr_format": 3}
+    return json.dumps({**doc, "node_type": "group"}, indent=2).encode()
+
+
 def _write_root_attrs(loc: Location, attrs: Mapping[str, Any]) -> None:
-    """Replace the root group's attributes (only the coordinator calls this)."""
-    root = zarr.open_group(loc.zarr_store(), mode="r+", path="")
-    root.attrs.put(_jsonable(attrs, "root attributes"))
+    """Replace the root group's attributes (only the coordinator calls this): one
+    write of the root ``zarr.json``."""
+    loc.write("zarr.json", group_meta(attrs))
 
 
 def _stale_parts(loc: Location) -> list[str]:
@@ -248,8 +259,8 @@ def create_store(
         "sources": [],
         "options": _jsonable(dict(options or {}), "options"),
     }
-    root = zarr.open_group(loc.zarr_store(), mode="w", attributes=attrs)
-    root.create_group(PARTS_GROUP)
+    loc.write_many({f"{PARTS_GROUP}/zarr.json": group_meta({})})
+    _write_root_attrs(loc, attrs)
     return StoreWriter(loc, attrs)
 
 
@@ -440,7 +451,7 @@ class PartWriter:
             self._key = f"{PARTS_GROUP}/{TMP_PREFIX}{part_name}-{uuid.uuid4().hex[:8]}"
         else:
             self._key = self._final_key
-        self._group: Any = None
+        self._started = False
         self._encoder = chunk_encoder(self._codec)
         self._chunks: list[bytes] = []
         self._n_shards = 0
@@ -450,6 +461,7 @@ class PartWriter:
         self._scenes: dict[str, list[np.ndarray]] = {k: [] for k in SCENE_FIELDS}
         self.n_samples = 0
         self.n_scenes = 0
+        self._written = 0  # bytes of the raster shards written so far
         self._done = False
 
     def __enter__(self) -> PartWriter:
@@ -461,22 +473,22 @@ class PartWriter:
         elif not self._done:
             self.commit()
 
-    def _ensure_group(self) -> None:
-        if self._group is not None:
+    def _start(self) -> None:
+        """Before the first write: refuse to replace a committed part unless
+        ``overwrite``; in place (no rename), hide the old part (its commit marker
+        first) and clear it. Nothing is written here: until the commit marker is, the
+        part's files are not a part (resume and finalize remove them)."""
+        if self._started:
             return
         loc = self._loc
-        if committed_part(loc, self.name) is not None and not self._overwrite:
+        old = committed_part(loc, self.name)
+        if old is not None and not self._overwrite:
             raise StoreError(f"{loc.url}: part {self.name!r} is already committed")
         if not loc.can_rename:
-            # In place: hide the old part first (its commit marker), then clear it.
-            loc.remove(part_meta_key(self.name))
+            if old is not None:
+                loc.remove(part_meta_key(self.name))
             loc.remove(self._final_key)
-        self._group = zarr.create_group(
-            store=loc.zarr_store(),
-            path=self._key,
-            attributes={"complete": False, "part": self.name},
-            overwrite=True,
-        )
+        self._started = True
 
     def append(self, samples: Mapping[str, Any], scenes: Mapping[str, Any] | None = None) -> None:
         """Add a batch of samples (all sample fields) and optionally new scenes.
@@ -505,7 +517,7 @@ class PartWriter:
         shard file is written exactly once, whole. The bytes are those zarr's sharding
         codec writes for the same array (``tests/rasterkit/test_store.py`` checks it).
         """
-        self._ensure_group()
+        self._start()
         encode = self._encoder
         for sample in raster:
             self._chunks.append(encode(np.ascontiguousarray(sample)))
@@ -524,6 +536,7 @@ class PartWriter:
         key = f"raster/c/{self._n_shards}/0/0/0"
         data = b"".join([*self._chunks, blob, crc])
         self._shard_entries[key] = manifest_entry(data)
+        self._written += len(data)
         self._loc.write(f"{self._key}/{key}", data)
         self._n_shards += 1
         self._chunks = []
@@ -542,12 +555,12 @@ class PartWriter:
         if attrs:
             self._attrs.update(_jsonable(dict(attrs), "part attrs"))
         try:
-            self._ensure_group()
+            self._start()
             self._flush_shard()
             files = self._metadata_and_small_arrays()
-            group_meta = files.pop("zarr.json")  # says complete: the commit marker
+            marker = files.pop("zarr.json")  # says complete: the commit marker
             self._loc.write_many({f"{self._key}/{k}": v for k, v in files.items()})
-            self._loc.write(f"{self._key}/zarr.json", group_meta)
+            self._loc.write(f"{self._key}/zarr.json", marker)
             if self._key != self._final_key:
                 self._rename_into_place()
         except BaseException:
@@ -558,9 +571,9 @@ class PartWriter:
             "part": self.name,
             "samples": self.n_samples,
             "scenes": self.n_scenes,
-            "shards": -(-self.n_samples // self._shard),
-            "bytes": self._loc.du(self._final_key),
-            "files": self._loc.count_files(self._final_key),
+            "shards": self._n_shards,
+            "bytes": self._written + sum(map(len, files.values())) + len(marker),
+            "files": self._n_shards + len(files) + 1,
         }
 
     def _metadata_and_small_arrays(self) -> dict[str, bytes]:
@@ -568,12 +581,25 @@ class PartWriter:
         part group's, with ``complete: true`` and the part's manifest).
 
         zarr builds them in memory (the part group with its final attributes, the
-        raster array's metadata, every small array); they are then written in one
-        batch, which costs a fraction of zarr's one round trip per file. The manifest
+        raster array's metadata, the two record arrays of the small fields, the
+        sharded ground truth); they are then written in one batch. The manifest
         (size and crc32c of every other file of the part, see
         :mod:`rasterkit.store.verify`) is computed from these bytes and the shards'.
         """
         files: dict[str, Any] = {}
+        small = {
+            k: _concat(v, SCHEMA[k].item_shape(self._dims), SCHEMA[k].dtype)
+            for k, v in self._small.items()
+        }
+        scenes = {
+            k: _concat(v, SCHEMA[k].item_shape(self._dims), SCHEMA[k].dtype)
+            for k, v in self._scenes.items()
+        }
+        records, layouts = {}, {}
+        for level, fields in (("sample", small), ("scene", scenes)):
+            array = RECORD_ARRAYS[level][0]
+            records[array], dtype = pack_records(fields, level, self._dims)
+            layouts[array] = record_layout(dtype)
         group = zarr.create_group(
             store=zarr.storage.MemoryStore(files),
             attributes={
@@ -584,40 +610,36 @@ class PartWriter:
                 "written": _now(),
                 "rasterkit_version": _rasterkit_version(),
                 "attrs": self._attrs,
+                "records": layouts,
             },
         )
-        c, h, w = self._dims["C"], self._dims["H"], self._dims["W"]
-        group.create_array(  # metadata only: the shards are written already
-            "raster",
-            shape=(self.n_samples, c, h, w),
-            dtype="uint8",
-            chunks=(1, c, h, w),
-            shards=(self._shard, c, h, w),
-            compressors=zarr_compressors(self._codec),
-            fill_value=0,
-            config={"write_empty_chunks": True},
-            dimension_names=("sample", "channel", "y", "x"),
-        )
+        raster_array(group, self.n_samples, self._dims, self._shard, self._codec)
         small_codec = zarr_compressors(SMALL_ARRAY_CODEC)
-        for k in (*SMALL_SAMPLE_FIELDS, *SCENE_FIELDS):
-            spec = SCHEMA[k]
-            parts = self._small[k] if k in self._small else self._scenes[k]
-            data = _concat(parts, spec.item_shape(self._dims), spec.dtype)
-            if k in SHARDED_SCENE_FIELDS:
-                n_shard = max(SCENE_CHUNK, -(-data.shape[0] // SCENE_CHUNK) * SCENE_CHUNK)
-                chunking = {
-                    "chunks": (SCENE_CHUNK, *data.shape[1:]),
-                    "shards": (n_shard, *data.shape[1:]),
-                }
-            else:
-                chunking = {"chunks": (max(1, data.shape[0]), *data.shape[1:])}
+        for level, (array, _names) in RECORD_ARRAYS.items():
+            data = records[array]
+            arr = group.create_array(
+                array,
+                shape=data.shape,
+                dtype="uint8",
+                chunks=(max(1, data.shape[0]), data.shape[1]),
+                compressors=small_codec,
+                config={"write_empty_chunks": True},
+                dimension_names=(level, "byte"),
+                attributes={"fields": layouts[array], "description": RECORD_DESCRIPTION},
+            )
+            if data.shape[0]:
+                arr[:] = data
+        for k in SHARDED_SCENE_FIELDS:
+            data = scenes[k]
+            n_shard = max(SCENE_CHUNK, -(-data.shape[0] // SCENE_CHUNK) * SCENE_CHUNK)
             arr = group.create_array(
                 k,
                 shape=data.shape,
-                dtype=str if spec.dtype == "str" else data.dtype,
+                dtype=data.dtype,
+                chunks=(SCENE_CHUNK, *data.shape[1:]),
+                shards=(n_shard, *data.shape[1:]),
                 compressors=small_codec,
                 config={"write_empty_chunks": True},
-                **chunking,
             )
             if data.shape[0]:
                 arr[:] = data
@@ -645,7 +667,7 @@ class PartWriter:
         """Remove whatever this writer wrote; the part stays invisible."""
         self._done = True
         self._chunks = []
-        if self._group is not None:
+        if self._started:
             with contextlib.suppress(OSError):
                 self._loc.remove(self._key)
 

@@ -19,13 +19,14 @@ import fsspec
 import numpy as np
 import pytest
 import zarr
-from zarr.codecs import TransposeCodec, ZstdCodec
+from zarr.codecs import ZstdCodec
 
 import rasterkit
 from rasterkit import store as rks
 from rasterkit.errors import StoreError
 from rasterkit.store import format as rk_format
 from rasterkit.store import location as rk_location
+from rasterkit.store.format import PART_ARRAYS
 
 #: Most stores here are never finalized; opening one warns (tested in test_store_damage.py).
 pytestmark = pytest.mark.filterwarnings("ignore::rasterkit.store.UnfinalizedStoreWarning")
@@ -263,10 +264,28 @@ def test_zarr_lists_and_reads_a_finished_store_without_warnings(three_parts):
         arrays = {k: v[...] for k, v in members.items() if isinstance(v, zarr.Array)}
     groups = {k for k, v in members.items() if isinstance(v, zarr.Group)}
     assert groups == {"parts", *(f"parts/{n}" for n in store.parts)}
-    assert set(arrays) == {f"parts/{n}/{k}" for n in store.parts for k in rks.SCHEMA}
+    assert set(arrays) == {f"parts/{n}/{k}" for n in store.parts for k in PART_ARRAYS}
     for name in store.parts:
-        got = {k: arrays[f"parts/{name}/{k}"] for k in rks.SCHEMA}
+        got = {"raster": arrays[f"parts/{name}/raster"]}
+        for k in ("gt_trajectory", "gt_valid"):
+            got[k] = arrays[f"parts/{name}/{k}"]
+        for k in ("samples", "scenes"):
+            got.update(_records(members[f"parts/{name}/{k}"], arrays[f"parts/{name}/{k}"]))
         _assert_part_equal(got, _part_contents(store, name))
+
+
+def _records(array: zarr.Array, data: np.ndarray) -> dict[str, np.ndarray]:
+    """The fields of a record array, decoded as its ``description`` attribute tells a
+    reader of another program to (numpy only, not rasterkit's decoder)."""
+    fields = array.attrs["fields"]
+    assert "numpy.dtype" in array.attrs["description"]
+    records = np.frombuffer(
+        data.tobytes(), dtype=np.dtype([(n, d, tuple(s)) for n, d, s in fields])
+    )
+    return {
+        n: np.char.decode(records[n], "utf-8") if records[n].dtype.kind == "S" else records[n]
+        for n in records.dtype.names
+    }
 
 
 def test_parts_of_older_stores_with_a_marker_file_still_read(tiny, three_parts):
@@ -283,17 +302,27 @@ def test_parts_of_older_stores_with_a_marker_file_still_read(tiny, three_parts):
     assert tiny.new_store(path, resume=True).completed_parts() == set(store.parts)
 
 
-def test_tensorstore_reads_the_raster_array(three_parts):
+def test_tensorstore_reads_every_array(three_parts):
     ts = pytest.importorskip("tensorstore")
     path, _ = three_parts
     store = rks.open_store(path)
     for name in ("00000", "00002"):
-        spec = {
-            "driver": "zarr3",
-            "kvstore": {"driver": "file", "path": str(path / "parts" / name / "raster")},
-        }
-        raster = ts.open(spec, read=True).result().read().result()
-        np.testing.assert_array_equal(raster, _part_contents(store, name)["raster"])
+        got = {}
+        for k in PART_ARRAYS:
+            spec = {
+                "driver": "zarr3",
+                "kvstore": {"driver": "file", "path": str(path / "parts" / name / k)},
+            }
+            got[k] = ts.open(spec, read=True).result().read().result()
+        want = _part_contents(store, name)
+        np.testing.assert_array_equal(got["raster"], want["raster"])
+        np.testing.assert_array_equal(got["gt_trajectory"], want["gt_trajectory"])
+        np.testing.assert_array_equal(got["gt_valid"], want["gt_valid"])
+        z = zarr.open_group(str(path), mode="r")
+        for k in ("samples", "scenes"):
+            from_ts = _records(z[f"parts/{name}/{k}"], np.asarray(got[k]))
+            for field, value in from_ts.items():
+                assert np.array_equal(value, want[field]), (k, field)
 
 
 # ------------------------------------------------------------ fast read path
@@ -362,26 +391,6 @@ def test_fast_path_reads_empty_chunks_as_fill(tiny, tmp_path):
     assert store.compressed_rasters() is not None
     for i in range(len(raster)):
         assert np.array_equal(store.get_raster(i), raster[i])
-
-
-def test_unsupported_codecs_fall_back_to_zarr(tiny, tmp_path):
-    writer = tiny.new_store(tmp_path / "t.zarr")
-    samples, _ = tiny.write_parts(writer, {"00000": (tiny.SHARD + 1, 1, 0)})["00000"]
-    arr = zarr.open_group(writer.url, mode="r+")["parts/00000"].create_array(
-        "raster",
-        shape=samples["raster"].shape,
-        dtype="uint8",
-        chunks=(1, tiny.C, tiny.H, tiny.W),
-        shards=(tiny.SHARD, tiny.C, tiny.H, tiny.W),
-        filters=[TransposeCodec(order=(0, 1, 3, 2))],
-        compressors=ZstdCodec(level=1),
-        overwrite=True,
-    )
-    arr[:] = samples["raster"]
-    store = rks.open_store(writer.url)
-    assert store.compressed_rasters() is None
-    for i in range(len(store)):
-        assert np.array_equal(store[i]["raster"], samples["raster"][i])
 
 
 def test_corrupt_shard_index_is_detected(tiny, tmp_path):
@@ -850,22 +859,3 @@ def test_compressed_rasters_round_trip_equals_get_raster(tiny, tmp_path):
     decoder.decode(None, out)  # an empty chunk reads as the fill value
     assert not out.any()
     assert chunks.read(-1) == blobs[-1]
-
-
-def test_compressed_rasters_need_one_chunk_format(tiny, tmp_path):
-    """Parts whose chunks decode differently cannot share one decoder."""
-    writer = tiny.new_store(tmp_path / "m.zarr")
-    samples, _ = tiny.write_parts(writer, {"00000": (3, 1, 0), "00001": (2, 1, 1)})["00001"]
-    arr = zarr.open_group(writer.url, mode="r+")["parts/00001"].create_array(
-        "raster",
-        shape=samples["raster"].shape,
-        dtype="uint8",
-        chunks=(1, tiny.C, tiny.H, tiny.W),
-        shards=(tiny.SHARD, tiny.C, tiny.H, tiny.W),
-        compressors=None,
-        overwrite=True,
-    )
-    arr[:] = samples["raster"]
-    store = rks.open_store(writer.url)
-    assert store.compressed_rasters() is None
-    assert np.array_equal(store.get_raster(4), samples["raster"][1])

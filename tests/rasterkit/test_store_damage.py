@@ -16,24 +16,24 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import uuid
 from collections.abc import Callable
 from pathlib import Path
 
-import fsspec
 import numpy as np
 import pytest
 from click.testing import CliRunner, Result
 
 from rasterkit import store as rks
+from rasterkit.errors import StoreError
 from rasterkit.store import DamagedStoreError, UnfinalizedStoreWarning, verify_store
 from rasterkit.store.checks import chunk_keys, expected_files
-from rasterkit.store.format import PartInfo
+from rasterkit.store.format import PART_ARRAYS, PartInfo
 from rasterkit.store.location import Location
 from rasterkit.store.verify import MANIFEST_KEY, manifest_entry
 from rasterkit_cli.rasterkit import main as cli
 
-SMALL_ARRAYS = [k for k in rks.SCHEMA if k != "raster"]
+#: The arrays of a part other than the raster.
+SMALL_ARRAYS = [k for k in PART_ARRAYS if k != "raster"]
 
 
 @pytest.fixture
@@ -53,15 +53,22 @@ def store_path(parts, tiny, tmp_path: Path) -> Path:
     return path
 
 
+@pytest.fixture(params=["local", "latency"])
+def url(request, store_path: Path) -> str:
+    """The store of ``store_path`` as readers see it: the local path, or the same files
+    through the latency test file system (rasterkit's object-store paths)."""
+    return str(store_path) if request.param == "local" else f"latency://{store_path}"
+
+
 @pytest.fixture
 def chunk_file(tiny, parts) -> Callable[..., Path]:
-    """``chunk_file(path, part, field, k=0)``, for the stores of ``parts``."""
+    """``chunk_file(path, part, array, k=0)``, for the stores of ``parts``."""
 
-    def chunk(path: Path, part: str, field: str, k: int = 0) -> Path:
-        """Chunk (or shard) number ``k`` of array ``field`` of ``part``."""
+    def chunk(path: Path, part: str, array: str, k: int = 0) -> Path:
+        """Chunk (or shard) number ``k`` of ``array`` of ``part``."""
         n, s, _ = parts[part]
-        keys = chunk_keys(field, n if rks.SCHEMA[field].level == "sample" else s, tiny.SHARD)
-        return path / "parts" / part / field / keys[k]
+        keys = chunk_keys(array, n if PART_ARRAYS[array][0] == "sample" else s, tiny.SHARD)
+        return path / "parts" / part / array / keys[k]
 
     return chunk
 
@@ -120,121 +127,145 @@ def test_manifest_lists_every_file_of_each_part(parts, tiny, store_path):
             assert entry == manifest_entry((store_path / "parts" / name / key).read_bytes())
 
 
-def test_clean_store_verifies_clean(parts, tiny, store_path):
-    report = verify_store(str(store_path))
-    assert report.ok and not report.notes and not report.unchecksummed
+def test_clean_store_verifies_clean(parts, tiny, url):
+    report = verify_store(url)
+    assert report.ok and not report.notes
     assert report.parts == 2 and report.samples == sum(p[0] for p in parts.values())
     assert report.files == sum(
         len(expected_files(PartInfo(k, *v[:2]), tiny.SHARD)) for k, v in parts.items()
     )
-    result = run_cli("verify", str(store_path))
+    result = run_cli("verify", url)
     assert result.exit_code == 0, result.output
     assert result.output.splitlines() == [report.summary()]
-    assert report.summary().startswith(f"{store_path}: OK: 2 parts, ")
+    assert report.summary().startswith(f"{url}: OK: 2 parts, ")
     assert "crc32c of every file" in report.summary()
-    as_json = json.loads(run_cli("verify", "--json", str(store_path)).output)
+    as_json = json.loads(run_cli("verify", "--json", url).output)
     assert as_json["ok"] and as_json["problems"] == []
 
 
 # ------------------------------------------------------------ missing chunks
 
+#: What reads each small array: the small fields (store[i], sample_fields) read the
+#: records of both levels, get_scene reads every array.
+READS = {
+    "samples": ("item", "sample_fields", "scene"),
+    "scenes": ("item", "sample_fields", "scene"),
+    "gt_trajectory": ("scene",),
+    "gt_valid": ("scene",),
+}
 
-@pytest.mark.parametrize("field", SMALL_ARRAYS)
-def test_missing_chunk_of_a_small_array(chunk_file, store_path, field):
-    chunk = chunk_file(store_path, "00000", field)
+
+def _read(store: rks.Store, what: str) -> object:
+    return {"item": lambda: store[0], "sample_fields": lambda: store.sample_fields}.get(
+        what, lambda: store.get_scene(0)
+    )()
+
+
+@pytest.mark.parametrize("array", SMALL_ARRAYS)
+def test_missing_chunk_of_a_small_array(chunk_file, store_path, url, array):
+    chunk = chunk_file(store_path, "00000", array)
     chunk.unlink()
     key = chunk.relative_to(store_path).as_posix()
-    store = rks.open_store(store_path)  # open stays cheap: parts are checked when read
-    for read in (lambda: store[0], lambda: store.sample_fields, lambda: store.get_scene(0)):
-        with pytest.raises(DamagedStoreError, match=f"part 00000: array {field}: .*{key}"):
-            read()
+    store = rks.open_store(url)  # open stays cheap: parts are checked when read
+    for what in ("item", "sample_fields", "scene"):
+        if what in READS[array]:
+            with pytest.raises(DamagedStoreError, match=f"part 00000: array {array}: .*{key}"):
+                _read(store, what)
+        else:
+            _read(store, what)  # this read does not need the lost chunk
     assert store[len(store) - 1]["part"] == "00001"  # the other part reads
-    assert problems(store_path) == [f"{key}: missing (chunk of array {field})"]
-    assert_info_and_show_fail(store_path, field, "00000", key)
-    verify = run_cli("verify", "-q", str(store_path))
+    assert problems(url) == [f"{key}: missing (chunk of array {array})"]
+    if "item" in READS[array]:
+        assert_info_and_show_fail(store_path, array, "00000", key)
+    verify = run_cli("verify", "-q", url)
     assert verify.exit_code == 1
-    assert verify.output.splitlines()[0] == f"{key}: missing (chunk of array {field})"
-    assert verify.output.splitlines()[-1].startswith(f"{store_path}: DAMAGED: 1 problem in part")
+    assert verify.output.splitlines()[0] == f"{key}: missing (chunk of array {array})"
+    assert verify.output.splitlines()[-1].startswith(f"{url}: DAMAGED: 1 problem in part")
 
 
 @pytest.mark.parametrize("fast", [True, False], ids=["direct", "zarr"])
-def test_missing_raster_shard(chunk_file, tiny, store_path, fast):
+def test_missing_raster_shard(chunk_file, tiny, store_path, url, fast):
     shard = chunk_file(store_path, "00000", "raster", 1)
     shard.unlink()
     key = shard.relative_to(store_path).as_posix()
-    store = rks.open_store(store_path, fast=fast)
+    store = rks.open_store(url, fast=fast)
     with pytest.raises(
         DamagedStoreError, match=f"array raster: chunk c/1/0/0/0 is missing .*{key}"
     ):
         store.get_raster(tiny.SHARD)  # zarr alone would return zeros here
-    assert problems(store_path) == [f"{key}: missing (chunk of array raster)"]
-    assert_info_and_show_fail(store_path, "raster", key)
+    assert problems(url) == [f"{key}: missing (chunk of array raster)"]
+    # info reads no raster (it costs a few requests however large the store); show does
+    assert run_cli("info", url).exit_code == 0
+    png = str(store_path.parent / "s.png")
+    assert_one_line_error(run_cli("show", url, str(tiny.SHARD), "-o", png), "raster", key)
 
 
 # --------------------------------------------------------- corrupt contents
 
 
-@pytest.mark.parametrize("field", ["future_xy", "object_id", "scenario_id", "gt_trajectory"])
-def test_corrupt_chunk_bytes_of_a_small_array(chunk_file, store_path, field):
-    chunk = chunk_file(store_path, "00000", field)
+@pytest.mark.parametrize("array", ["samples", "scenes", "gt_trajectory"])
+def test_corrupt_chunk_bytes_of_a_small_array(chunk_file, store_path, url, array):
+    chunk = chunk_file(store_path, "00000", array)
     chunk.write_bytes(b"\x07" * chunk.stat().st_size)  # same size, other bytes
     key = chunk.relative_to(store_path).as_posix()
-    store = rks.open_store(store_path)
-    with pytest.raises(DamagedStoreError, match=f"parts/00000/{field} does not decode"):
-        store.get_scene(0) if field == "gt_trajectory" else store[0]
-    [problem] = problems(store_path)
+    store = rks.open_store(url)
+    with pytest.raises(DamagedStoreError, match=f"parts/00000/{array} does not decode"):
+        store.get_scene(0) if array == "gt_trajectory" else store[0]
+    [problem] = problems(url)
     assert problem.startswith(f"{key}: checksum mismatch: crc32c ")
-    if field != "gt_trajectory":  # info reads the small fields, not the ground truth
-        assert_one_line_error(run_cli("info", str(store_path)), field, "does not decode")
+    if array != "gt_trajectory":  # info reads the small fields, not the ground truth
+        assert_one_line_error(run_cli("info", url), array, "does not decode")
 
 
-def test_corrupt_raster_chunk(chunk_file, store_path):
+def test_corrupt_raster_chunk(chunk_file, store_path, url):
     shard = chunk_file(store_path, "00000", "raster", 0)
     blob = bytearray(shard.read_bytes())
     blob[:8] = b"\x07" * 8  # the first sample's zstd frame header; the index stays intact
     shard.write_bytes(bytes(blob))
     key = shard.relative_to(store_path).as_posix()
-    store = rks.open_store(store_path)
+    store = rks.open_store(url)
     with pytest.raises(DamagedStoreError, match=f"{key} \\(sample 0\\) does not decode"):
         store.get_raster(0)
     store.get_raster(1)  # the other samples of the shard read
-    [problem] = problems(store_path)
+    [problem] = problems(url)
     assert problem.startswith(f"{key}: checksum mismatch")
     png = str(store_path.parent / "s.png")
-    assert_one_line_error(run_cli("show", str(store_path), "0", "-o", png), key, "does not decode")
+    assert_one_line_error(run_cli("show", url, "0", "-o", png), key, "does not decode")
 
 
-def test_flipped_bit_is_found_by_verify(chunk_file, store_path):
+def test_flipped_bit_is_found_by_verify(chunk_file, store_path, url):
     """Chunks without an inner checksum may decode after a bit flip: verify finds it."""
-    chunk = chunk_file(store_path, "00001", "object_id")
+    chunk = chunk_file(store_path, "00001", "samples")
     blob = bytearray(chunk.read_bytes())
     blob[len(blob) // 2] ^= 0x01
     chunk.write_bytes(bytes(blob))
-    [problem] = problems(store_path)
-    assert problem.startswith("parts/00001/object_id/c/0: checksum mismatch")
+    [problem] = problems(url)
+    assert problem.startswith("parts/00001/samples/c/0/0: checksum mismatch")
 
 
-def test_truncated_raster_shard(chunk_file, store_path):
+def test_truncated_raster_shard(chunk_file, store_path, url):
     shard = chunk_file(store_path, "00001", "raster", 0)
     cut(shard, 0.01)
     key = shard.relative_to(store_path).as_posix()
     with pytest.raises(DamagedStoreError, match="truncated"):
-        rks.open_store(store_path).get_raster(-1)
-    [problem] = problems(store_path)
+        rks.open_store(url).get_raster(-1)
+    [problem] = problems(url)
     assert problem.startswith(f"{key}: {shard.stat().st_size} bytes, the manifest records ")
 
 
-@pytest.mark.parametrize("field", ["future_xy", "scenario_id", "raster"])
-def test_truncated_array_metadata(store_path, field):
-    meta = store_path / "parts" / "00000" / field / "zarr.json"
+@pytest.mark.parametrize("array", ["samples", "scenes", "raster"])
+def test_truncated_array_metadata(store_path, url, array):
+    """Reads take an array's layout from the store's format, not from its zarr.json:
+    they go on; zarr's own path and verify find the damage."""
+    meta = store_path / "parts" / "00000" / array / "zarr.json"
     cut(meta)
     key = meta.relative_to(store_path).as_posix()
-    store = rks.open_store(store_path)
-    with pytest.raises(DamagedStoreError, match=f"{key} is unreadable"):
-        store[0]
-    [problem] = problems(store_path)
+    assert rks.open_store(url)[0]["part"] == "00000"
+    if array == "raster":
+        with pytest.raises(DamagedStoreError, match=f"{key} is unreadable"):
+            rks.open_store(url, fast=False)[0]
+    [problem] = problems(url)
     assert problem.startswith(f"{key}: {meta.stat().st_size} bytes, the manifest records ")
-    assert_info_and_show_fail(store_path, key, "unreadable")
 
 
 # ------------------------------------------------------------- whole parts
@@ -257,28 +288,43 @@ PART_DAMAGE: dict[str, tuple[Callable[[Path], None], str]] = {
 
 
 @pytest.mark.parametrize("kind", list(PART_DAMAGE))
-def test_lost_part_fails_to_open(parts, store_path, kind):
+def test_lost_part_fails_to_open_or_at_its_first_read(parts, store_path, url, kind):
+    """A lost directory fails the open (one listing of parts/ shows it); a lost or
+    broken commit marker fails the part's first read (open reads no part)."""
     damage, why = PART_DAMAGE[kind]
     damage(store_path)
     n, s, _ = parts["00001"]
-    with pytest.raises(DamagedStoreError) as err:
-        rks.open_store(store_path)
+    if kind == "deleted-directory":
+        with pytest.raises(DamagedStoreError) as err:
+            rks.open_store(url)
+    else:
+        store = rks.open_store(url)
+        assert store[0]["part"] == "00000"  # the intact part reads
+        with pytest.raises(DamagedStoreError) as err:
+            store[len(store) - 1]
     message = str(err.value)
     assert f"part 00001 ({n} samples, {s} scenes) is recorded but not on storage: {why}" in message
     assert "--resume" in message and "rasterkit verify" in message and "\n" not in message
-    assert problems(store_path) == [
+    assert problems(url) == [
         f"parts/00001: part 00001 ({n} samples, {s} scenes) is recorded but not on storage: {why}"
     ]
-    assert_info_and_show_fail(store_path, "part 00001", why)
+    assert_info_and_show_fail(store_path, "part 00001", why, index=-1)
 
 
-def test_extra_part_fails_to_open(store_path):
+def test_extra_part_fails_to_open(store_path, url):
     shutil.copytree(store_path / "parts" / "00001", store_path / "parts" / "00002")
     message = "part 00002 (5 samples) is on storage but not recorded in the root attributes"
     with pytest.raises(DamagedStoreError, match=message.replace("(", r"\(").replace(")", r"\)")):
-        rks.open_store(store_path)
-    assert problems(store_path) == [f"parts/00002: {message}"]
+        rks.open_store(url)
+    assert problems(url) == [f"parts/00002: {message}"]
     assert_info_and_show_fail(store_path, "part 00002", "not recorded")
+
+
+def test_extra_directory_that_is_no_part_does_not_fail_open(store_path, url):
+    (store_path / "parts" / "stray").mkdir()
+    (store_path / "parts" / "stray" / "file").write_bytes(b"x")
+    assert len(rks.open_store(url)) == 2 * 8 + 3 + 5
+    assert verify_store(url).ok
 
 
 def _edit_root(path: Path, edit: Callable[[dict], None]) -> None:
@@ -289,31 +335,37 @@ def _edit_root(path: Path, edit: Callable[[dict], None]) -> None:
     meta_path.write_text(json.dumps(meta))
 
 
-def test_root_attributes_with_other_part_counts(store_path):
-    _edit_root(store_path, lambda a: a["parts"][1].update(samples=480))
+def test_root_attributes_with_other_part_counts(store_path, url):
+    def edit(attrs: dict) -> None:
+        attrs["parts"][1].update(samples=480)
+        attrs["totals"]["samples"] += 475  # consistent totals: only the part read finds it
+
+    _edit_root(store_path, edit)
     message = "part 00001 holds 5 samples, 2 scenes; the root records 480 samples, 2 scenes"
+    store = rks.open_store(url)
     with pytest.raises(DamagedStoreError, match=message):
-        rks.open_store(store_path)
-    assert f"parts/00001: {message}" in problems(store_path)
-    assert_info_and_show_fail(store_path, message)
+        store[len(store) - 1]
+    assert f"parts/00001: {message}" in problems(url)
+    assert_info_and_show_fail(store_path, message, index=-1)
 
 
-def test_root_attributes_with_other_totals(store_path):
+def test_root_attributes_with_other_totals(store_path, url):
     _edit_root(store_path, lambda a: a["totals"].update(samples=960))
     with pytest.raises(DamagedStoreError, match=r"totals .* disagree with its parts list"):
-        rks.open_store(store_path)
-    [problem] = problems(store_path)
+        rks.open_store(url)
+    [problem] = problems(url)
     assert problem.startswith("zarr.json: the root's totals")
     assert_info_and_show_fail(store_path, "totals")
 
 
-def test_root_attributes_with_another_raster_shape(store_path):
+def test_root_attributes_with_another_raster_shape(store_path, url):
     _edit_root(store_path, lambda a: a["raster_shape"].__setitem__(1, 99))
-    with pytest.raises(DamagedStoreError, match=r"parts/00000/raster/zarr\.json: shape"):
-        rks.open_store(store_path).get_raster(0)
-    found = problems(store_path)
+    with pytest.raises(DamagedStoreError, match=r"raster_shape disagrees with the stored chunks"):
+        rks.open_store(url).get_raster(0)
+    found = problems(url)
     assert len(found) == 2 and all("the root a raster shape of [25, 99, 16]" in p for p in found)
-    assert_info_and_show_fail(store_path, "raster/zarr.json: shape")
+    png = str(store_path.parent / "s.png")
+    assert_one_line_error(run_cli("show", url, "0", "-o", png), "raster_shape disagrees")
 
 
 # ----------------------------------------------- unfinished and older stores
@@ -337,30 +389,21 @@ def test_unfinalized_store_opens_with_its_committed_parts_and_a_warning(parts, t
     assert report.summary().endswith("; not finalized")
 
 
-def _strip_manifests(path: Path) -> None:
-    """Make the store look written before the manifest existed."""
-    for meta_path in (path / "parts").glob("*/zarr.json"):
-        meta = json.loads(meta_path.read_text())
-        del meta["attributes"][MANIFEST_KEY]
-        meta_path.write_text(json.dumps(meta, indent=2))
+def test_part_without_manifest_is_a_problem(store_path, url):
+    meta_path = store_path / "parts" / "00001" / "zarr.json"
+    meta = json.loads(meta_path.read_text())
+    del meta["attributes"][MANIFEST_KEY]
+    meta_path.write_text(json.dumps(meta, indent=2))
+    assert problems(url) == [
+        "parts/00001/zarr.json: its manifest: missing (every part of this format has one)"
+    ]
 
 
-def test_store_without_manifest_verifies_presence_and_decoding(chunk_file, store_path):
-    _strip_manifests(store_path)
-    report = verify_store(str(store_path))
-    assert report.ok and report.unchecksummed == ["00000", "00001"]
-    assert "2 of them predate checksums: presence and decoding only" in report.summary()
-    result = run_cli("verify", str(store_path))
-    assert result.exit_code == 0
-    assert "presence and decodability checked only" in result.output
-    shard = chunk_file(store_path, "00000", "raster", 2)
-    shard.unlink()
-    chunk = chunk_file(store_path, "00001", "future_xy")
-    chunk.write_bytes(b"\x07" * chunk.stat().st_size)
-    found = problems(store_path)
-    assert found[0] == "parts/00000/raster/c/2/0/0/0: missing (chunk of array raster)"
-    assert found[1].startswith("parts/00001/future_xy: unreadable: parts/00001/future_xy does not")
-    assert len(found) == 2
+def test_store_of_format_1_is_refused_in_one_line(store_path, url):
+    _edit_root(store_path, lambda a: a.update(format_version=1))
+    with pytest.raises(StoreError, match=r"store format version 1: .*rasterkit upgrade"):
+        rks.open_store(url)
+    assert_one_line_error(run_cli("info", url), "format version 1", "rasterkit upgrade")
 
 
 def test_resume_rewrites_a_lost_part(tmp_path):
@@ -382,47 +425,6 @@ def test_resume_rewrites_a_lost_part(tmp_path):
     got = store.get_batch(range(len(store)))
     assert all(np.array_equal(got[k], want[k]) for k in want)
     assert verify_store(out).ok
-
-
-# ------------------------------------------------------------- object stores
-
-
-def test_memory_store_lists_each_part_once_and_verifies(parts, tiny, monkeypatch):
-    url = f"memory://rasterkit-damage-{uuid.uuid4().hex}.zarr"
-    fs, root = fsspec.core.url_to_fs(url)
-    try:
-        writer = tiny.new_store(url)
-        tiny.write_parts(writer, parts)
-        writer.finalize()
-        assert verify_store(url).ok
-        listings: list[str] = []
-        original = Location.file_sizes
-
-        def counting(self: Location, key: str) -> dict[str, int]:
-            listings.append(key)
-            return original(self, key)
-
-        monkeypatch.setattr(Location, "file_sizes", counting)
-        store = rks.open_store(url)
-        assert listings == []  # open lists no part
-        assert len(store.sample_fields["object_id"]) == len(store)
-        store.get_raster(0)
-        assert listings == ["parts/00000", "parts/00001"]  # one listing per part
-        fs.rm(f"{root}/parts/00001/future_xy/c/0/0/0")
-        fresh = rks.open_store(url)
-        with pytest.raises(DamagedStoreError, match="array future_xy: chunk c/0/0/0 is missing"):
-            fresh[len(fresh) - 1]
-        assert [str(p) for p in verify_store(url).problems] == [
-            "parts/00001/future_xy/c/0/0/0: missing (chunk of array future_xy)"
-        ]
-        fs.rm(f"{root}/parts/00000/zarr.json")
-        with pytest.raises(
-            DamagedStoreError, match=r"part 00000 .* is recorded but not on storage"
-        ):
-            rks.open_store(url)
-    finally:
-        if fs.exists(root):
-            fs.rm(root, recursive=True)
 
 
 def test_verify_of_a_missing_store_is_one_line(tmp_path):
