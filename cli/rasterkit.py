@@ -643,8 +643,7 @@ class _BytesProgress:
 def verify(ctx: click.Context, store_path: str, as_json: bool, quiet: bool) -> None:
     """Check every file of the store STORE_PATH: present, of the recorded size and crc32c.
 
-    Prints a line per problem, then a summary; exits 1 if the store is damaged. Parts
-    written before checksums were recorded are checked for presence and decodability.
+    Prints a line per problem, then a summary; exits 1 if the store is damaged.
     """
     from rasterkit.store import verify_store
 
@@ -661,6 +660,45 @@ def verify(ctx: click.Context, store_path: str, as_json: bool, quiet: bool) -> N
         for line in report.lines():
             click.echo(line)
     ctx.exit(0 if report.ok else 1)
+
+
+@main.command(context_settings=CONTEXT)
+@click.argument("store_path")
+@click.option("--quiet", "-q", is_flag=True, help="No progress bar.")
+def upgrade(store_path: str, quiet: bool) -> None:
+    """Bring the store STORE_PATH of format 1 up to the current format, in place.
+
+    Rewrites each part's small fields as the two record arrays of format 2 and keeps
+    the rasters and the ground truth as they are (a fraction of a conversion's time).
+    A killed upgrade is continued by running it again; a current store is left as it
+    is. Holds the store's lock, like a conversion.
+    """
+    from tqdm import tqdm
+
+    from rasterkit.store import FORMAT_VERSION
+    from rasterkit.store.upgrade import upgrade_store
+
+    bar = None if quiet else tqdm(unit="part", delay=1.0, file=sys.stderr, desc="upgrade")
+
+    def progress(done: int, total: int) -> None:
+        if bar is not None:
+            bar.total = total
+            bar.update(done - bar.n)
+
+    try:
+        result = upgrade_store(store_path, progress=progress)
+    except (RasterkitError, OSError) as exc:
+        raise _store_error(store_path, exc) from None
+    finally:
+        if bar is not None:
+            bar.close()
+    if result["upgraded"] or result["skipped"]:
+        click.echo(
+            f"{store_path}: upgraded to format {FORMAT_VERSION}: {result['upgraded']} of "
+            f"{result['parts']} parts rewritten ({result['skipped']} done before)"
+        )
+    else:
+        click.echo(f"{store_path}: already format {FORMAT_VERSION} ({result['parts']} parts)")
 
 
 if __name__ == "__main__":

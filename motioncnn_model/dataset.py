@@ -114,8 +114,13 @@ class StoreRasters:
         """Decode the rasters of ``gidx`` into ``out`` (B, C, H, W) uint8 (``epoch``
         changes nothing: stored rasters are what they are)."""
         ks, local = self.locate(gidx)
-        for n, (k, j) in enumerate(zip(ks.tolist(), local.tolist())):
-            self.stores[k].get_raster(j, out[n])
+        stores = np.unique(ks).tolist()
+        if len(stores) == 1:  # decoded in place
+            self.stores[stores[0]].get_rasters(local.tolist(), out[: len(gidx)])
+            return
+        for k in stores:
+            rows = np.nonzero(ks == k)[0]
+            out[rows] = self.stores[k].get_rasters(local[rows].tolist())
 
     def augmented(self, augment: Any) -> StoreRasters:
         """Stored rasters cannot be drawn from moved frames: always a ValueError."""
@@ -128,12 +133,12 @@ class StoreRasters:
 
     def _chunks(self) -> list[CompressedRasters | None]:
         if self._compressed is None:
-            self._compressed = [s.compressed_rasters() if s.is_local else None for s in self.stores]
+            self._compressed = [s.compressed_rasters() for s in self.stores]
         return self._compressed
 
     def compressed_supported(self) -> bool:
-        """Whether the rasters can travel as compressed chunks: every store is local
-        and hands them out (remote stores are better read where they are decoded)."""
+        """Whether the rasters can travel as compressed chunks: every store hands them
+        out (local or not: the workers read a batch's chunks at once)."""
         return all(c is not None for c in self._chunks())
 
     def auto_transport(self, num_workers: int) -> str:
@@ -149,16 +154,17 @@ class StoreRasters:
         chunks, concatenated). Needs :meth:`compressed_supported`."""
         chunks = self._chunks()
         ks, local = self.locate(gidx)
-        sizes = np.empty(len(gidx), np.int64)
-        blobs: list[bytes] = []
-        for n, (k, j) in enumerate(zip(ks.tolist(), local.tolist())):
+        blobs: list[bytes | None] = [None] * len(gidx)
+        for k in np.unique(ks).tolist():
             source = chunks[k]
             if source is None:
                 raise ValueError(f"{self.stores[k].url} cannot hand out compressed rasters")
-            blob = source.read(j)
-            sizes[n] = -1 if blob is None else len(blob)
-            blobs.append(blob or b"")
-        return {"store": ks.astype(np.int32), "sizes": sizes, "data": b"".join(blobs)}
+            rows = np.nonzero(ks == k)[0]
+            for row, blob in zip(rows.tolist(), source.read_many(local[rows].tolist())):
+                blobs[row] = blob
+        sizes = np.array([-1 if b is None else len(b) for b in blobs], np.int64)
+        data = b"".join(b or b"" for b in blobs)
+        return {"store": ks.astype(np.int32), "sizes": sizes, "data": data}
 
     def decode_compressed(
         self,

@@ -35,11 +35,19 @@ from fsspec.implementations.local import LocalFileSystem
 from fsspec.implementations.memory import MemoryFileSystem
 from fsspec.spec import AbstractFileSystem
 
-__all__ = ["COUNTS", "LatencyFileSystem", "MemoryLatencyFileSystem", "counts", "reset_counts"]
+__all__ = [
+    "COUNTS",
+    "LatencyFileSystem",
+    "MemoryLatencyFileSystem",
+    "counts",
+    "peak_in_flight",
+    "reset_counts",
+]
 
 #: Requests made in this process, by kind.
 COUNTS: Counter[str] = Counter()
 _LOCK = threading.Lock()
+_FLIGHT = {"now": 0, "peak": 0}
 
 
 def counts() -> dict[str, int]:
@@ -50,10 +58,18 @@ def counts() -> dict[str, int]:
     return out
 
 
+def peak_in_flight() -> int:
+    """The most requests that were waiting at once since the last :func:`reset_counts`
+    (above 1 only where requests overlap, i.e. with a latency above 0)."""
+    with _LOCK:
+        return _FLIGHT["peak"]
+
+
 def reset_counts() -> None:
-    """Forget the requests counted so far."""
+    """Forget the requests counted so far (and the peak in flight)."""
     with _LOCK:
         COUNTS.clear()
+        _FLIGHT["peak"] = _FLIGHT["now"]
 
 
 class LatencyFileSystem(AbstractFileSystem):
@@ -78,11 +94,17 @@ class LatencyFileSystem(AbstractFileSystem):
 
     # -- requests
 
-    def _request(self, kind: str, n: int = 1) -> None:
+    def _request(self, kind: str) -> None:
         with _LOCK:
-            COUNTS[kind] += n
-        if self.latency > 0:
-            time.sleep(self.latency)
+            COUNTS[kind] += 1
+            _FLIGHT["now"] += 1
+            _FLIGHT["peak"] = max(_FLIGHT["peak"], _FLIGHT["now"])
+        try:
+            if self.latency > 0:
+                time.sleep(self.latency)
+        finally:
+            with _LOCK:
+                _FLIGHT["now"] -= 1
 
     @classmethod
     def _executor(cls) -> ThreadPoolExecutor:
@@ -238,7 +260,7 @@ class LatencyFileSystem(AbstractFileSystem):
         path = self._strip_protocol(path)
         if "r" in mode:
             return io.BytesIO(self.cat_file(path))
-        return _Upload(self, path)
+        return _Upload(self, path, exclusive="x" in mode)
 
     # -- the backend, unmetered
 
@@ -267,14 +289,18 @@ class MemoryLatencyFileSystem(LatencyFileSystem):
 
 
 class _Upload(io.BytesIO):
-    """A file opened for writing: one request (the whole object) when closed."""
+    """A file opened for writing: one request (the whole object) when closed; an
+    ``exclusive`` one (mode ``xb``) is a conditional write that fails if the object
+    exists, as on a bucket."""
 
-    def __init__(self, fs: LatencyFileSystem, path: str):
+    def __init__(self, fs: LatencyFileSystem, path: str, exclusive: bool = False):
         super().__init__()
-        self._target = (fs, path)
+        self._target = (fs, path, "create" if exclusive else "overwrite")
 
     def close(self) -> None:
         if not self.closed:
-            fs, path = self._target
-            fs.pipe_file(path, self.getvalue())
-        super().close()
+            fs, path, mode = self._target
+            try:
+                fs.pipe_file(path, self.getvalue(), mode=mode)
+            finally:
+                super().close()

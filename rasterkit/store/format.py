@@ -55,9 +55,9 @@ FORMAT_VERSION = 2
 #: Format versions this rasterkit refuses, with how to bring such a store up to date.
 OLD_FORMATS = {
     1: "format 1 keeps each small field in an array of its own (about 40 files a part, "
-    "one request each on an object store); convert the inputs again, or run "
-    "`rasterkit upgrade STORE`, which rewrites the small fields in place and keeps the "
-    "rasters",
+    "one request each on an object store); run `rasterkit upgrade STORE`, which "
+    "rewrites the small fields in place and keeps the rasters (or convert the inputs "
+    "again)",
 }
 
 PARTS_GROUP = "parts"
@@ -509,7 +509,8 @@ def read_root_attrs(loc: Location) -> dict[str, Any]:
         )
     version = attrs.get("format_version")
     if version in OLD_FORMATS:
-        raise StoreError(f"{loc.url}: store format version {version}: {OLD_FORMATS[version]}")
+        how = OLD_FORMATS[version].replace("STORE", loc.url)
+        raise StoreError(f"{loc.url}: store format version {version}: {how}")
     if version != FORMAT_VERSION:
         raise StoreError(
             f"{loc.url}: store format version {version!r}; this rasterkit reads "

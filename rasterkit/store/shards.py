@@ -56,7 +56,8 @@ def make_decoder(
     if name == "zstd":
         return numcodecs.zstd.decompress, zstd_content_size, crc
     if name == "blosc":
-        return numcodecs.blosc.decompress, lambda src: numcodecs.blosc.cbuffer_sizes(src)[0], crc
+        # the blosc header: version, versionlz, flags, typesize, then nbytes (uint32 LE)
+        return numcodecs.blosc.decompress, lambda src: int.from_bytes(src[4:8], "little"), crc
     if name == "gzip":
         gz = numcodecs.GZip()
         return (lambda src, out: gz.decode(src, out=out)), lambda src: None, crc

@@ -595,11 +595,6 @@ class PartWriter:
             k: _concat(v, SCHEMA[k].item_shape(self._dims), SCHEMA[k].dtype)
             for k, v in self._scenes.items()
         }
-        records, layouts = {}, {}
-        for level, fields in (("sample", small), ("scene", scenes)):
-            array = RECORD_ARRAYS[level][0]
-            records[array], dtype = pack_records(fields, level, self._dims)
-            layouts[array] = record_layout(dtype)
         group = zarr.create_group(
             store=zarr.storage.MemoryStore(files),
             attributes={
@@ -610,25 +605,11 @@ class PartWriter:
                 "written": _now(),
                 "rasterkit_version": _rasterkit_version(),
                 "attrs": self._attrs,
-                "records": layouts,
             },
         )
         raster_array(group, self.n_samples, self._dims, self._shard, self._codec)
+        group.attrs["records"] = add_record_arrays(group, small, scenes, self._dims)
         small_codec = zarr_compressors(SMALL_ARRAY_CODEC)
-        for level, (array, _names) in RECORD_ARRAYS.items():
-            data = records[array]
-            arr = group.create_array(
-                array,
-                shape=data.shape,
-                dtype="uint8",
-                chunks=(max(1, data.shape[0]), data.shape[1]),
-                compressors=small_codec,
-                config={"write_empty_chunks": True},
-                dimension_names=(level, "byte"),
-                attributes={"fields": layouts[array], "description": RECORD_DESCRIPTION},
-            )
-            if data.shape[0]:
-                arr[:] = data
         for k in SHARDED_SCENE_FIELDS:
             data = scenes[k]
             n_shard = max(SCENE_CHUNK, -(-data.shape[0] // SCENE_CHUNK) * SCENE_CHUNK)
@@ -670,6 +651,36 @@ class PartWriter:
         if self._started:
             with contextlib.suppress(OSError):
                 self._loc.remove(self._key)
+
+
+def add_record_arrays(
+    group: Any,
+    samples: Mapping[str, np.ndarray],
+    scenes: Mapping[str, np.ndarray],
+    dims: Mapping[str, int],
+) -> dict[str, list[list[Any]]]:
+    """Create a part's two record arrays (:data:`RECORD_ARRAYS`: the small per-sample
+    and per-scene fields, one packed record an item) in zarr ``group``, with their
+    data; returns their layouts (the part's ``records`` attribute)."""
+    layouts = {}
+    small_codec = zarr_compressors(SMALL_ARRAY_CODEC)
+    for level, fields in (("sample", samples), ("scene", scenes)):
+        array = RECORD_ARRAYS[level][0]
+        data, dtype = pack_records(fields, level, dims)
+        layouts[array] = record_layout(dtype)
+        arr = group.create_array(
+            array,
+            shape=data.shape,
+            dtype="uint8",
+            chunks=(max(1, data.shape[0]), data.shape[1]),
+            compressors=small_codec,
+            config={"write_empty_chunks": True},
+            dimension_names=(level, "byte"),
+            attributes={"fields": layouts[array], "description": RECORD_DESCRIPTION},
+        )
+        if data.shape[0]:
+            arr[:] = data
+    return layouts
 
 
 def _concat(chunks: list[np.ndarray], item_shape: tuple[int, ...], dtype: str) -> np.ndarray:

@@ -231,10 +231,12 @@ def _dead_pid() -> int:
     return proc.pid
 
 
-@pytest.mark.parametrize("where", ["local-without-flock", "memory"])
+@pytest.mark.parametrize("where", ["local-without-flock", "memory", "latency"])
 def test_lock_without_flock_uses_the_pid_and_the_heartbeat(where, tmp_path, monkeypatch):
     if where == "memory":
         store = f"memory://lock-test-{uuid.uuid4().hex}/s.zarr"
+    elif where == "latency":  # an object store: exclusive create, every request counted
+        store = f"latency://{tmp_path}/s.zarr"
     else:
         monkeypatch.setattr(rk_lock, "fcntl", None)
         store = str(tmp_path / "s.zarr")
