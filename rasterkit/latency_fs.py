@@ -276,7 +276,11 @@ class LatencyFileSystem(AbstractFileSystem):
         """Whether ``entry`` (an ``ls`` entry or a path) is a directory with no file
         under it: a bucket has no such thing (a prefix exists only through its keys)."""
         path = entry["name"] if isinstance(entry, dict) else entry
-        return bool(self._fs.isdir(path)) and not self._fs.find(path)
+        if not self._fs.isdir(path):
+            return False
+        if isinstance(self._fs, LocalFileSystem):  # stop at the first file
+            return not any(files for _root, _dirs, files in os.walk(path))
+        return not self._fs.find(path)
 
 
 class MemoryLatencyFileSystem(LatencyFileSystem):

@@ -86,29 +86,6 @@ class Location:
                 return f.read()
         return bytes(self.fs.cat_file(self.path(key)))
 
-    def read_many(self, keys: list[str]) -> dict[str, Any]:
-        """The bytes at each key, or the exception reading it raised
-        (FileNotFoundError where absent); one concurrent ``cat`` on fsspec."""
-        out: dict[str, Any] = {}
-        if self.local or len(keys) < 2:
-            for key in keys:
-                try:
-                    out[key] = self.read(key)
-                except Exception as exc:
-                    out[key] = exc
-            return out
-        paths = {self.path(k): k for k in keys}
-        try:
-            blobs = self.fs.cat(list(paths), on_error="return")
-        except FileNotFoundError:  # every path absent
-            blobs = {}
-        strip = self.fs._strip_protocol
-        found = {strip(str(p)): b for p, b in blobs.items()}
-        for path, key in paths.items():
-            blob = found.get(strip(path), FileNotFoundError(path))
-            out[key] = blob if isinstance(blob, BaseException) else bytes(blob)
-        return out
-
     def read_json(self, key: str) -> Any:
         """The JSON document at ``key``."""
         return json.loads(self.read(key))
@@ -171,15 +148,8 @@ class Location:
         os.replace(self.path(src), self.path(dst))
 
     def du(self, key: str = "") -> int:
-        """Bytes stored under ``key``."""
-        if self.local:
-            total = 0
-            for dirpath, _dirs, files in os.walk(self.path(key)):
-                for name in files:
-                    with contextlib.suppress(FileNotFoundError):
-                        total += os.stat(os.path.join(dirpath, name)).st_size
-            return total
-        return int(self.fs.du(self.path(key), total=True))
+        """Bytes stored under ``key`` (one listing on fsspec, a walk on local paths)."""
+        return sum(self.file_sizes(key).values())
 
     def file_sizes(self, key: str) -> dict[str, int]:
         """Every file under ``key`` as {key relative to ``key``: size in bytes}; one
@@ -208,7 +178,5 @@ class Location:
         return out
 
     def count_files(self, key: str = "") -> int:
-        """Number of files (objects) under ``key``."""
-        if self.local:
-            return sum(len(files) for _d, _s, files in os.walk(self.path(key)))
-        return len(self.fs.find(self.path(key)))
+        """Number of files (objects) under ``key`` (one listing on fsspec)."""
+        return len(self.file_sizes(key))

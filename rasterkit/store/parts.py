@@ -108,8 +108,14 @@ def damaged(where: str, exc: BaseException) -> DamagedStoreError:
 
 
 #: A byte range of a store file: (key, start, nbytes); a negative start counts from
-#: the end of the file (the last ``-start`` bytes, ``nbytes`` of them).
-Range = tuple[str, int, int]
+#: the end of the file (the last ``-start`` bytes, ``nbytes`` of them); a start of
+#: None is the whole file.
+Range = tuple[str, int | None, int]
+
+
+def whole(key: str) -> Range:
+    """The range of all of file ``key``."""
+    return key, None, 0
 
 
 def read_ranges(loc: Location, files: OpenFiles, ranges: Sequence[Range]) -> list[Any]:
@@ -119,7 +125,7 @@ def read_ranges(loc: Location, files: OpenFiles, ranges: Sequence[Range]) -> lis
         out: list[Any] = []
         for key, start, nbytes in ranges:
             try:
-                out.append(files.pread(key, nbytes, start))
+                out.append(loc.read(key) if start is None else files.pread(key, nbytes, start))
             except Exception as exc:
                 out.append(exc)
         return out
@@ -127,7 +133,7 @@ def read_ranges(loc: Location, files: OpenFiles, ranges: Sequence[Range]) -> lis
         return []
     paths = [loc.path(key) for key, _, _ in ranges]
     starts = [start for _, start, _ in ranges]
-    ends = [None if start < 0 else start + nbytes for _, start, nbytes in ranges]
+    ends = [None if start is None or start < 0 else start + nbytes for _, start, nbytes in ranges]
     try:
         blobs = loc.fs.cat_ranges(paths, starts, ends, on_error="return")
     except Exception as exc:  # a file system that raises for the batch
@@ -316,7 +322,8 @@ class PartReader:
         if self._fields is not None:
             return
         if blobs is None:
-            blobs = self._loc.read_many(self.first_keys())
+            keys = self.first_keys()
+            blobs = dict(zip(keys, read_ranges(self._loc, self._files, [whole(k) for k in keys])))
         meta = check_marker(self._loc, self.info, blobs[part_meta_key(self.info.name)])
         layouts = meta.get("records") or {}
         out: dict[str, dict[str, np.ndarray]] = {}

@@ -35,7 +35,7 @@ from rasterkit.store.format import (
     read_root_attrs,
 )
 from rasterkit.store.location import Location
-from rasterkit.store.parts import OpenFiles, PartReader, read_ranges
+from rasterkit.store.parts import OpenFiles, PartReader, read_ranges, whole
 
 __all__ = ["CompressedRasters", "Store", "open_store"]
 
@@ -227,14 +227,25 @@ class Store:
         return reader
 
     def _load(self, ps: Iterable[int]) -> None:
-        """Read the small fields of parts ``ps`` that are not read yet, in one batch
-        (one concurrent ``cat`` on fsspec: a first touch costs one round trip)."""
-        todo = [self._part(p) for p in ps if not self._part(p).loaded]
+        """Read the small fields of parts ``ps`` that are not read yet, in batches of
+        :data:`_LOAD_BATCH` parts (one concurrent round on fsspec)."""
+        todo = sorted({p for p in ps if not self._part(p).loaded})
         for k in range(0, len(todo), self._LOAD_BATCH):
-            batch = todo[k : k + self._LOAD_BATCH]
-            blobs = self._loc.read_many([key for part in batch for key in part.first_keys()])
-            for part in batch:
-                part.load(blobs)
+            self._fetch(todo[k : k + self._LOAD_BATCH], [])
+
+    def _fetch(self, load: Sequence[int], indices: Sequence[tuple[int, int]]) -> None:
+        """One round of reads: the first read of parts ``load`` (commit marker and small
+        fields) and the raster shard indices ``indices`` ((part, shard) pairs), all at
+        once (local: one after another; fsspec: one concurrent ``cat_ranges``)."""
+        keys = {p: self._part(p).first_keys() for p in load}
+        ranges = [whole(key) for p in load for key in keys[p]]
+        ranges += [self._part(p).rasters.index_range(s) for p, s in indices]
+        blobs = read_ranges(self._loc, self._fds, ranges)
+        got = dict(zip((r[0] for r in ranges[: len(ranges) - len(indices)]), blobs))
+        for p in load:
+            self._part(p).load(got)
+        for (p, s), blob in zip(indices, blobs[len(ranges) - len(indices) :]):
+            self._part(p).rasters.set_index(s, blob)
 
     # -- small fields
 
@@ -285,14 +296,22 @@ class Store:
         given. Their bytes are read at once (:meth:`read_chunks`)."""
         if out is None:
             out = np.empty((len(indices), *self.raster_shape), dtype=np.uint8)
-        located = [self._locate(self._norm(i)) for i in indices]
+        self._decode([self._locate(self._norm(i)) for i in indices], out)
+        return out
+
+    def _decode(
+        self, located: Sequence[tuple[int, int]], out: np.ndarray, load: bool = False
+    ) -> None:
+        """Decode the rasters of (part, index in the part) pairs into ``out``; with
+        ``load``, read their parts' small fields in the same round."""
         if not self._fast:
+            if load:
+                self._load(p for p, _ in located)
             for k, (p, j) in enumerate(located):
                 self._part(p).rasters.read_zarr([j], out[k : k + 1])
-            return out
-        for k, (blob, (p, j)) in enumerate(zip(self._read_chunks(located), located)):
+            return
+        for k, (blob, (p, j)) in enumerate(zip(self._read_chunks(located, load), located)):
             self._part(p).rasters.decode(j, blob, out[k])
-        return out
 
     def read_chunks(self, indices: Sequence[int]) -> list[bytes | None]:
         """The compressed inner chunks of samples ``indices`` as stored (None for an
@@ -301,8 +320,12 @@ class Store:
         concurrent ``cat_ranges``), so a batch costs about one round trip."""
         return self._read_chunks([self._locate(self._norm(i)) for i in indices])
 
-    def _read_chunks(self, located: Sequence[tuple[int, int]]) -> list[bytes | None]:
-        """:meth:`read_chunks` of (part number, index in the part) pairs."""
+    def _read_chunks(
+        self, located: Sequence[tuple[int, int]], load: bool = False
+    ) -> list[bytes | None]:
+        """:meth:`read_chunks` of (part number, index in the part) pairs; with ``load``,
+        the first read of their parts joins the round of the shard indices (a cold
+        ``store[i]`` costs two round trips, not three)."""
         self._check_pid()
         by_part: dict[int, list[int]] = {}
         for p, j in located:
@@ -311,9 +334,9 @@ class Store:
         if any(r.shards is None for r in rasters.values()):
             raise StoreError(f"{self.url}: rasters opened with fast=False have no chunk access")
         need = [(p, s) for p, local in by_part.items() for s in rasters[p].missing_indices(local)]
-        blobs = read_ranges(self._loc, self._fds, [rasters[p].index_range(s) for p, s in need])
-        for (p, s), blob in zip(need, blobs):
-            rasters[p].set_index(s, blob)
+        cold = [p for p in by_part if load and not self._part(p).loaded]
+        if need or cold:
+            self._fetch(cold, need)
         ranges = [rasters[p].chunk_range(j) for p, j in located]
         wanted = [k for k, r in enumerate(ranges) if r is not None]
         out: list[bytes | None] = [None] * len(located)
@@ -342,8 +365,9 @@ class Store:
         i = self._norm(index)
         p, j = self._locate(i)
         part = self._part(p)
-        fields = part.fields()  # first: it checks the part's commit marker
-        raster = self.get_raster(i)
+        raster = np.empty(self._shape, dtype=np.uint8)
+        self._decode([(p, j)], raster[None], load=True)  # with the part's first read
+        fields = part.fields()
         out: dict[str, Any] = {"raster": raster}
         for k, kind in _FIELD_KINDS:
             v = fields[k][j]
@@ -363,18 +387,18 @@ class Store:
         b = idx.shape[0]
         raster = np.empty((b, *self.raster_shape), dtype=np.uint8)
         part_of = np.searchsorted(self._starts, idx, side="right") - 1
-        self._load(np.unique(part_of).tolist())
-        self.get_rasters(idx.tolist(), raster)
+        local = idx - self._starts[part_of]
+        self._decode(list(zip(part_of.tolist(), local.tolist())), raster, load=True)
         per_field: dict[str, list[np.ndarray]] = {k: [] for k in SMALL_SAMPLE_FIELDS}
         order = []
         scenario = np.empty(b, dtype=object)
         for p in np.unique(part_of).tolist():
             where = np.nonzero(part_of == p)[0]
-            local = (idx[where] - self._starts[p]).astype(np.int64)
+            rows = local[where]
             fields = self._part(p).fields()
             for k in SMALL_SAMPLE_FIELDS:
-                per_field[k].append(fields[k][local])
-            scenario[where] = self._part(p).scenes()["scenario_id"][fields["scene_index"][local]]
+                per_field[k].append(fields[k][rows])
+            scenario[where] = self._part(p).scenes()["scenario_id"][fields["scene_index"][rows]]
             order.append(where)
         inverse = np.empty(b, dtype=np.int64)
         if order:

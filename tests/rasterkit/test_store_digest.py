@@ -1,17 +1,22 @@
-"""Restructuring keeps stores byte-identical: digests of stores written today against
-the digests of stores written by the code before the restructuring (commit 9b8efe4),
-kept in ``data/store_digests.json``: the synthetic example and the real record, both
-presets, both selections of the real record.
+"""Stores stay what they were: digests of stores written today against digests of
+stores written by the code before format 2 (commit 62ded1a, format 1; its files matched
+the digests of the stores of the code before the restructuring, commit 9b8efe4), kept
+in ``data/store_digests.json``: the synthetic example and the real record, both presets,
+both selections of the real record.
 
-The digest covers every data file (path and bytes) and every ``zarr.json`` (canonical
-JSON, wall-clock times masked, absolute paths cut to their base names). It leaves out
-the commit markers of format 1 (``_COMPLETE``; a part's own ``zarr.json`` is its marker
-now) and takes the root's layer list apart, because the reference preset's map layer
-has its own name since (see docs/user-guide.md, "Older stores"). It also leaves out
-exactly one attribute that the golden stores predate: ``manifest`` in each part
-group's ``zarr.json`` (``parts/<name>/zarr.json``; the size and crc32c of the part's
-other files, see docs/store-format.md), whose content follows from the data files
-that the "data" digest covers; every other attribute and file is digested as before.
+The formats differ in how a part stores its small fields (one array each in format 1,
+two record arrays in format 2), so the digest covers what must not change in either:
+
+* ``kept_files``: the files of the arrays both formats write the same (raster shards,
+  the sharded ground truth, and their ``zarr.json``), path and bytes;
+* ``fields``: every per-sample field and every scene as the store's reader returns them
+  (dtype, shape, bytes);
+* ``meta``: the root attributes and each part's attributes (canonical JSON, wall-clock
+  times masked, absolute paths cut to their base names), less what names the format
+  and the code (``format_version``, ``rasterkit_version``, ``zarr_version``) and what
+  describes the files of one format (a part's ``manifest`` and ``records``);
+* ``layers``: the root's layer list, apart (the reference preset's map layer has its
+  own name since the older digests, see docs/user-guide.md, "Older stores").
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ import os
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 from rasterkit.convert import ConvertOptions, convert
@@ -32,10 +38,12 @@ GOLDEN = json.loads((Path(__file__).parent / "data" / "store_digests.json").read
 
 #: Attributes that hold a wall-clock time.
 _TIMES = {"created", "modified", "finalized", "written"}
-#: Files that are not part of the data or its description: the commit markers.
-_MARKERS = {"_COMPLETE"}
-#: The part attribute newer than the golden digests (checksums of the part's files).
-_PART_MANIFEST = "manifest"
+#: Root attributes that say which format and code wrote the store.
+_ROOT_FORMAT = {"format_version", "rasterkit_version", "zarr_version", "upgraded"}
+#: Part attributes that describe the files of one format (the bytes are digested).
+_PART_FORMAT = {"manifest", "records", "rasterkit_version"}
+#: Arrays whose metadata and bytes are the same in every format.
+_KEPT_ARRAYS = ("raster", "gt_trajectory", "gt_valid")
 
 
 def _mask(value: Any, key: str = "") -> Any:
@@ -51,37 +59,45 @@ def _mask(value: Any, key: str = "") -> Any:
 
 
 def store_digest(path: str | os.PathLike[str]) -> dict[str, str]:
-    """sha256 of the store's data files (path and bytes), of its metadata (every
-    zarr.json, canonical JSON with times masked and absolute paths cut to their
-    base names, the root's layer list apart, the parts' ``manifest`` left out) and
-    of the root's layer list."""
+    """The four digests of the module docstring of the store at ``path``."""
+    from rasterkit.store import open_store
+    from rasterkit.store.format import SCENE_FIELDS, SMALL_SAMPLE_FIELDS
+
     root = Path(path)
-    data, meta = hashlib.sha256(), hashlib.sha256()
-    layers = None
-    for file in sorted(p for p in root.rglob("*") if p.is_file()):
-        rel = file.relative_to(root).as_posix()
-        if file.name in _MARKERS:
-            continue
-        if file.name == "zarr.json":
-            doc = _mask(json.loads(file.read_bytes()))
-            if rel == "zarr.json":
-                layers = doc["attributes"]["raster"].pop("layers")
-            elif _is_part_group(rel):
-                doc["attributes"].pop(_PART_MANIFEST)
-            meta.update(rel.encode() + b"\0" + json.dumps(doc, sort_keys=True).encode() + b"\0")
-        else:
-            data.update(rel.encode() + b"\0" + file.read_bytes() + b"\0")
+    store = open_store(path)
+    kept, meta, content = hashlib.sha256(), hashlib.sha256(), hashlib.sha256()
+    doc = _mask(json.loads((root / "zarr.json").read_bytes()))
+    layers = doc["attributes"]["raster"].pop("layers")
+    for k in _ROOT_FORMAT:
+        doc["attributes"].pop(k, None)
+    meta.update(json.dumps(doc, sort_keys=True).encode())
+    for part in store.parts:
+        pdir = root / "parts" / part
+        pdoc = _mask(json.loads((pdir / "zarr.json").read_bytes()))
+        for k in _PART_FORMAT:
+            pdoc["attributes"].pop(k, None)
+        meta.update(part.encode() + json.dumps(pdoc, sort_keys=True).encode())
+        for array in _KEPT_ARRAYS:
+            for f in sorted((pdir / array).rglob("*")):
+                if f.is_file():
+                    kept.update(f.relative_to(root).as_posix().encode() + b"\0" + f.read_bytes())
+    fields = store.sample_fields
+    for k in (*SMALL_SAMPLE_FIELDS, "scenario_id"):
+        a = np.asarray(fields[k])
+        blob = "\0".join(a.tolist()).encode() if a.dtype.kind == "U" else a.tobytes()
+        content.update(f"{k} {a.dtype} {a.shape}".encode() + blob)
+    for g in range(store.n_scenes):
+        scene = store.get_scene(g)
+        for k in SCENE_FIELDS:
+            v = scene[k]
+            blob = v.encode() if isinstance(v, str) else f"{v.dtype}".encode() + v.tobytes()
+            content.update(k.encode() + blob)
     return {
-        "data": data.hexdigest(),
+        "kept_files": kept.hexdigest(),
+        "fields": content.hexdigest(),
         "meta": meta.hexdigest(),
-        "layers": hashlib.sha256(json.dumps(layers, sort_keys=True).encode()).hexdigest(),
+        "layers": _layers_digest(layers),
     }
-
-
-def _is_part_group(rel: str) -> bool:
-    """Whether ``rel`` is a part group's metadata, ``parts/<name>/zarr.json``."""
-    bits = rel.split("/")
-    return len(bits) == 3 and bits[0] == "parts" and bits[2] == "zarr.json"
 
 
 def _convert(inputs: list[str], out: Path, preset: str, selection: str) -> dict[str, Any]:
@@ -104,7 +120,8 @@ def synthetic_shards(tmp_path_factory: pytest.TempPathFactory) -> list[str]:
 def test_synthetic_example_store_is_unchanged(synthetic_shards, preset, tmp_path) -> None:
     got = _convert(synthetic_shards, tmp_path / "s.zarr", preset, "tracks_to_predict")
     want = GOLDEN[f"synthetic/{preset}/tracks_to_predict"]
-    assert got["data"] == want["data"]
+    assert got["kept_files"] == want["kept_files"]
+    assert got["fields"] == want["fields"]
     assert got["meta"] == want["meta"]
     if preset == "motioncnn":
         assert got["layers"] == want["layers"]
@@ -116,7 +133,8 @@ def test_synthetic_example_store_is_unchanged(synthetic_shards, preset, tmp_path
 def test_real_record_store_is_unchanged(real_record, preset, selection, tmp_path) -> None:
     got = _convert([str(real_record)], tmp_path / "r.zarr", preset, selection)
     want = GOLDEN[f"real/{preset}/{selection}"]
-    assert got["data"] == want["data"]
+    assert got["kept_files"] == want["kept_files"]
+    assert got["fields"] == want["fields"]
     assert got["meta"] == want["meta"]
     if preset == "motioncnn":
         assert got["layers"] == want["layers"]

@@ -64,10 +64,13 @@ def test_first_read_of_a_part_then_one_request_a_sample(tiny, tmp_path, latency)
     n = 3 * tiny.SHARD  # three raster shards
     url, data = _store(tiny, tmp_path / "s.zarr", 2, n=n)
     store = rks.open_store(url)
+    latency(0.02)
     first, cost = _counted(lambda: store[0])
     assert cost["total"] <= 5
-    # the commit marker and both record objects, one shard index, one chunk
+    # the commit marker, both record objects and one shard index together, then a chunk
     assert cost == {"read": 5, "total": 5}
+    assert latency_fs.peak_in_flight() == 4
+    latency(0.0)
     assert np.array_equal(first["raster"], data["00000"][0]["raster"][0])
     costs = [_counted(lambda j=j: store[j])[1]["total"] for j in range(1, n)]
     # one ranged read a sample, one more for the index of each new shard
