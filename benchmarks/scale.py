@@ -13,8 +13,10 @@ counted; batched requests overlap, as on a bucket) at 0, 20 and 50 ms a request:
 
 * ``open``: ``open_store`` (seconds, requests);
 * ``info``: ``rasterkit info`` in this process (seconds, requests);
-* ``store[i] cold``: samples/s in random order from a fresh open, with the requests
-  of a part's first read and of each later sample; ``warm``: the same samples again;
+* ``store[i] cold``: samples/s in random order from a fresh open (every sample of a
+  local store; ``--remote-samples`` through the latency file system, where nearly
+  each is a part's first read), with the requests of a part's first read and of a
+  later sample of that part; ``warm``: the same samples again;
 * ``BatchLoader``: samples/s of random batches of 48 with 1, 2 and 4 worker processes
   (the default transport: compressed chunks, decoded in the main process), and the
   requests in flight at once (one worker's batch: its shard indices, then its chunks);
@@ -23,9 +25,12 @@ counted; batched requests overlap, as on a bucket) at 0, 20 and 50 ms a request:
 Usage::
 
     python benchmarks/scale.py [--parts 1000] [--latencies 0 20 50] [--workers 1 2 4]
-        [--samples 300] [--batches 20] [--quick]
+        [--samples 0] [--remote-samples 60] [--batches 20] [--rounds 3] [--quick]
 
-``--quick`` (100 parts, 20 ms only, a few samples): a minute, for a smoke run.
+Local rows are the median of ``--rounds`` rounds alternating between the two stores
+(the machine may be shared); rows through the latency file system are one round
+(their time is the requests'). ``--quick`` (100 parts, 20 ms only, a few samples, one
+round): a minute, for a smoke run.
 """
 
 from __future__ import annotations
@@ -133,8 +138,8 @@ def reads(url: str, n: int, seed: int) -> dict[str, float]:
 
 
 def loader_rate(url: str, workers: int, batches: int) -> tuple[float, int]:
-    """Samples/s of random batches of 48 through BatchLoader, and the peak requests in
-    flight of one worker-side batch read in this process."""
+    """Samples/s of random batches of 48 through BatchLoader (from its second batch: the
+    workers are up), and the peak requests in flight of one worker-side batch read."""
     from motioncnn_model.dataset import MotionDataset
     from motioncnn_model.loader import BatchLoader
     from motioncnn_model.sampler import EpochBatchSampler
@@ -184,70 +189,92 @@ def arguments() -> argparse.Namespace:
     ap.add_argument("--parts", type=int, default=1000, help="parts of the many-part store")
     ap.add_argument("--latencies", type=float, nargs="+", default=[0, 20, 50], help="ms")
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 2, 4])
-    ap.add_argument("--samples", type=int, default=300, help="store[i] samples (local)")
+    ap.add_argument(
+        "--samples", type=int, default=0, help="store[i] samples, local (default 0: all)"
+    )
     ap.add_argument("--remote-samples", type=int, default=60, help="store[i] samples (latency)")
     ap.add_argument("--batches", type=int, default=20, help="BatchLoader batches of 48")
+    ap.add_argument("--rounds", type=int, default=3, help="rounds of the local rows")
     ap.add_argument("--quick", action="store_true", help="100 parts, 20 ms, few samples")
     args = ap.parse_args()
     if args.quick:
         args.parts, args.latencies, args.workers = 100, [20.0], [2]
-        args.samples, args.remote_samples, args.batches = 100, 20, 5
+        args.samples, args.remote_samples, args.batches, args.rounds = 100, 20, 5, 1
     return args
+
+
+def measure(name: str, url: str, ms: float, args: argparse.Namespace) -> dict[str, Any]:
+    """One row: every figure of one store at one location."""
+    from rasterkit_cli.rasterkit import main as cli
+
+    set_latency(ms)
+    open_s, open_req = median_of(lambda: open_store(url))
+    info_s, info_req = median_of(lambda: CliRunner().invoke(cli, ["info", url]), 1)
+    n = (args.samples or 10**9) if "://" not in url else args.remote_samples
+    row: dict[str, Any] = {
+        "store": name,
+        "where": "local" if "://" not in url else f"latency {ms:g} ms",
+        "open s": open_s,
+        "open req": open_req,
+        "info s": info_s,
+        "info req": info_req,
+        **reads(url, n, seed=0),
+    }
+    for w in args.workers:
+        row[f"loader {w}w/s"], row["in flight"] = loader_rate(url, w, args.batches)
+    print(row, file=sys.stderr)
+    return row
+
+
+def median_row(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """The median of each figure over rounds of one case."""
+    out = dict(rows[0])
+    for k, v in rows[0].items():
+        if isinstance(v, (int, float)):
+            out[k] = statistics.median(r[k] for r in rows)
+    return out
 
 
 def main() -> None:
     args = arguments()
-    from rasterkit_cli.rasterkit import main as cli
-
     tmp = Path(tempfile.mkdtemp(prefix="rasterkit-scale-"))
     try:
         source = source_store(tmp)
         per = 8
         t = time.perf_counter()
-        many = build(tmp / "many.zarr", source, args.parts, per)
-        few = build(tmp / "few.zarr", source, 4, args.parts * per // 4)
+        stores = {
+            f"{args.parts} parts": build(tmp / "many.zarr", source, args.parts, per),
+            "4 parts": build(tmp / "few.zarr", source, 4, args.parts * per // 4),
+        }
         print(
             f"stores written in {time.perf_counter() - t:.0f} s: {args.parts} x {per} and "
             f"4 x {args.parts * per // 4} samples",
             file=sys.stderr,
         )
-        rows = []
-        cases: list[tuple[str, str, float]] = []
-        for name, path in ((f"{args.parts} parts", many), ("4 parts", few)):
-            cases.append((name, path, 0.0))
-        for ms in args.latencies:
-            for name, path in ((f"{args.parts} parts", many), ("4 parts", few)):
-                cases.append((name, f"latency://{path}", ms))
-        for name, url, ms in cases:
-            set_latency(ms)
-            where = "local" if "://" not in url else f"latency {ms:g} ms"
-            open_s, open_req = median_of(lambda url=url: open_store(url))
-            info_s, info_req = median_of(lambda url=url: CliRunner().invoke(cli, ["info", url]), 1)
-            n = args.samples if "://" not in url else args.remote_samples
-            r = reads(url, n, seed=0)
-            row = {
-                "store": name,
-                "where": where,
-                "open s": open_s,
-                "open req": open_req,
-                "info s": info_s,
-                "info req": info_req,
-                **r,
-            }
-            for w in args.workers:
-                rate, peak = loader_rate(url, w, args.batches)
-                row[f"loader {w}w/s"] = rate
-                row["in flight"] = peak
-            rows.append(row)
-            print(row, file=sys.stderr)
+        os.sync()  # written back, then read once: both stores alike in the page cache
+        for path in stores.values():
+            for f in Path(path).rglob("*"):
+                if f.is_file():
+                    f.read_bytes()
+        # local: rounds alternating between the stores (the machine may be noisy)
+        local: dict[str, list[dict[str, Any]]] = {name: [] for name in stores}
+        for _ in range(args.rounds):
+            for name, path in stores.items():
+                local[name].append(measure(name, path, 0.0, args))
+        rows = [median_row(r) for r in local.values()]
+        for ms in args.latencies:  # request-bound: one round
+            for name, path in stores.items():
+                rows.append(measure(name, f"latency://{path}", ms, args))
         set_latency(0)
-        conv = convert_requests(tmp)
-        print_table(rows, args.workers, conv)
+        print_table(rows, args.workers, convert_requests(tmp), args.rounds)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def print_table(rows: list[dict[str, Any]], workers: list[int], conv: dict[str, float]) -> None:
+def print_table(
+    rows: list[dict[str, Any]], workers: list[int], conv: dict[str, float], rounds: int
+) -> None:
+    """The table, markdown, and the conversion's requests a part."""
     cols = [
         "store",
         "where",

@@ -525,6 +525,8 @@ def _info_report(store: Store, store_path: str) -> dict[str, Any]:
     n = len(store)
     types = Counter(store.sample_fields["agent_type"].tolist()) if n else Counter()
     direct = store.compressed_rasters() is not None
+    recorded = store.recorded_size()
+    size, files = recorded if recorded else (store.nbytes_on_disk(), store.n_files())
     return {
         "store": store_path,
         "samples": n,
@@ -536,8 +538,9 @@ def _info_report(store: Store, store_path: str) -> dict[str, Any]:
         "layers": attrs.get("raster", {}).get("layers"),
         "options": attrs.get("options"),
         "sources": attrs.get("sources", []),
-        "bytes_on_disk": store.nbytes_on_disk(),
-        "files": store.n_files(),
+        "bytes_on_disk": size,
+        "files": files,
+        "size_recorded": recorded is not None,
         "format_version": attrs.get("format_version"),
         "rasterkit_version": attrs.get("rasterkit_version"),
         "finalized": attrs.get("finalized"),
@@ -566,7 +569,10 @@ def _print_info(report: dict[str, Any]) -> None:
     click.echo(f"selection   {opts.get('selection')}, limit {opts.get('limit')}")
     size, files = report["bytes_on_disk"], report["files"]
     per = size / n if n else 0
-    click.echo(f"on disk     {size / 1e6:.2f} MB in {files} files ({per / 1e3:.1f} KB/sample)")
+    how = "parts, as recorded at commit" if report["size_recorded"] else "listed"
+    click.echo(
+        f"on disk     {size / 1e6:.2f} MB in {files} files ({per / 1e3:.1f} KB/sample; {how})"
+    )
     click.echo(f"sources     {len(report['sources'])}")
     for s in report["sources"][:20]:
         click.echo(

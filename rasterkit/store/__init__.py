@@ -9,18 +9,21 @@ This package is the one place that knows the on-disk format (documented in
         zarr.json               group
         00017/                  one committed part per input shard (source index)
           zarr.json             group; attributes: complete, n_samples, n_scenes, attrs,
-                                manifest (size, crc32c of every other file of the part);
-                                the commit marker (written last, or renamed into place)
+                                records (the layouts below), manifest (size, crc32c of
+                                every other file); the commit marker (written last, or
+                                renamed into place)
           raster/               (N, C, H, W) uint8, sharded, one sample per inner chunk
-          future_xy/ ...        other per-sample arrays, one chunk each
-          scenario_id/ ...      per-scene arrays
+          samples/              (N, 866) uint8: the small per-sample fields, one packed
+                                record a sample
+          scenes/               (S, R) uint8: the small per-scene fields
+          gt_trajectory/ gt_valid/   the scenes' ground truth, sharded
         .tmp-00018-1a2b3c4d/    a part being written (never read)
 
 Modules, one concern each:
 
 * :mod:`~rasterkit.store.format`: the format itself: the schema (:data:`SCHEMA`),
-  raster codecs, part names, format constants, field validation and the rule that
-  says which parts are committed.
+  the arrays of a part and the record layouts, raster codecs, part names, format
+  constants, field validation and the rule that says which parts are committed.
 * :mod:`~rasterkit.store.location`: where a store lives (a local directory or an
   fsspec URL) and the file operations on it.
 * :mod:`~rasterkit.store.writer`: :func:`create_store` (the coordinator) makes the
@@ -31,15 +34,17 @@ Modules, one concern each:
 * :mod:`~rasterkit.store.reader`: :func:`open_store` returns a :class:`Store`, a
   random-access sequence of sample dicts; :meth:`Store.compressed_rasters` hands
   loaders the rasters as stored (:class:`CompressedRasters`).
-* :mod:`~rasterkit.store.parts`: the reader's per-part handle (arrays, small fields,
-  rasters, shard index cache, file descriptors).
+* :mod:`~rasterkit.store.parts`: the reader's per-part handle (small fields, ground
+  truth, rasters, shard index cache, file descriptors) and batched byte-range reads.
 * :mod:`~rasterkit.store.shards`: the hand-written decoder of the zarr v3 sharded
   raster arrays, which reads one sample without zarr indexing.
 * :mod:`~rasterkit.store.checks`: what open and a part's first read check (the
-  committed parts against the root attributes, every written file present), raising
-  :class:`DamagedStoreError`.
+  recorded parts against one listing, each part's commit marker against the root's
+  counts), raising :class:`DamagedStoreError`.
 * :mod:`~rasterkit.store.verify`: the per-part manifest (size and crc32c of every
   file) and :func:`verify_store`, the full check behind ``rasterkit verify``.
+* :mod:`~rasterkit.store.upgrade`: ``rasterkit upgrade``, format 1 to format 2 in
+  place.
 """
 
 from rasterkit.store.checks import DamagedStoreError, UnfinalizedStoreWarning

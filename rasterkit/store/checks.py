@@ -49,9 +49,9 @@ __all__ = [
     "chunk_keys",
     "compare_parts",
     "expected_files",
+    "lost_files",
     "missing_file",
     "open_parts",
-    "part_repair",
     "part_state",
     "recorded_parts",
 ]
@@ -113,11 +113,16 @@ def missing_file(prefix: str, key: str) -> str:
     )
 
 
-def part_repair(loc: Location, name: str) -> str:
-    """How to repair one damaged part, for messages."""
-    return (
-        f"`rasterkit verify {loc.url}` lists every problem; delete {PARTS_GROUP}/{name} "
-        "and rerun the conversion with --resume to rewrite the part"
+def lost_files(loc: Location, part: str, keys: Sequence[str]) -> DamagedStoreError:
+    """The error that files ``keys`` (relative to the part) of part ``part`` are
+    missing: each array and chunk in words, and how to repair the part."""
+    prefix = f"{PARTS_GROUP}/{part}"
+    shown = "; ".join(missing_file(prefix, k) for k in keys[:_SHOWN])
+    more = f"; and {len(keys) - _SHOWN} more" if len(keys) > _SHOWN else ""
+    return DamagedStoreError(
+        f"{loc.url}: damaged: part {part}: {shown}{more}; `rasterkit verify {loc.url}` "
+        f"lists every problem; delete {prefix} and rerun the conversion with --resume "
+        "to rewrite the part"
     )
 
 

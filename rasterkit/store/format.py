@@ -533,7 +533,7 @@ def part_meta_key(name: str) -> str:
     return f"{PARTS_GROUP}/{name}/zarr.json"
 
 
-def _part_info(name: str, blob: bytes) -> PartInfo | None:
+def part_info(name: str, blob: bytes) -> PartInfo | None:
     """The part, if ``blob`` (its group ``zarr.json``) says it is complete."""
     try:
         meta = json.loads(blob)
@@ -549,7 +549,7 @@ def committed_part(loc: Location, name: str) -> PartInfo | None:
     """Part ``name`` if it is committed (its group metadata exists and says
     ``complete: true``), else None."""
     try:
-        return _part_info(name, loc.read(part_meta_key(name)))
+        return part_info(name, loc.read(part_meta_key(name)))
     except (FileNotFoundError, NotADirectoryError):
         return None
 
@@ -566,5 +566,5 @@ def committed_parts(loc: Location) -> list[PartInfo]:
         for path, blob in blobs.items():
             name = str(path).rstrip("/").split("/")[-2]
             if name in names and not isinstance(blob, BaseException):
-                infos.append(_part_info(name, blob))
+                infos.append(part_info(name, blob))
     return sorted((p for p in infos if p is not None), key=lambda p: p.name)

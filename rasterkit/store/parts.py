@@ -27,13 +27,7 @@ import numpy as np
 import zarr
 
 from rasterkit.errors import StoreError
-from rasterkit.store.checks import (
-    DamagedStoreError,
-    check_marker,
-    chunk_keys,
-    missing_file,
-    part_repair,
-)
+from rasterkit.store.checks import DamagedStoreError, check_marker, chunk_keys, lost_files
 from rasterkit.store.format import (
     MAX_U64,
     PART_ARRAYS,
@@ -201,12 +195,8 @@ class PartRasters:
     def _unreadable(self, where: str, key: str, exc: BaseException) -> DamagedStoreError:
         """The error for shard file ``key`` that could not be read: missing, or ``exc``."""
         if isinstance(exc, (FileNotFoundError, NotADirectoryError)):
-            part = self._prefix.split("/")[-2]
-            return DamagedStoreError(
-                f"{self._loc.url}: damaged: part {part}: "
-                f"{missing_file(self._prefix.rsplit('/', 1)[0], key.split('/', 2)[2])}; "
-                f"{part_repair(self._loc, part)}"
-            )
+            _parts, part, within = key.split("/", 2)
+            return lost_files(self._loc, part, [within])
         return damaged(f"{where} cannot be read", exc)
 
     def checked(self, j: int, r: Range, blob: Any) -> bytes:
@@ -289,7 +279,7 @@ class PartReader:
         self._rasters: PartRasters | None = None
         #: Samples per raster shard (the raster array's chunk grid).
         self._shard_samples = int(raster_meta["chunk_grid"]["configuration"]["chunk_shape"][0])
-        self._present: set[str] = set()  # arrays whose chunks are known to be there
+        self._arrays: dict[str, Any] = {}  # zarr arrays opened (their chunks all there)
 
     @property
     def url(self) -> str:
@@ -337,14 +327,10 @@ class PartReader:
             if not n:
                 out[level] = {k: v[:0] for k, v in unpack_records(b"", dtype).items()}
                 continue
-            key = f"{self._prefix}/{array}/{chunk_keys(array, 1)[0]}"
-            blob = blobs.get(key, FileNotFoundError(key))
+            chunk = f"{array}/{chunk_keys(array, 1)[0]}"
+            blob = blobs.get(f"{self._prefix}/{chunk}", FileNotFoundError(chunk))
             if isinstance(blob, (FileNotFoundError, NotADirectoryError)):
-                raise DamagedStoreError(
-                    f"{self._loc.url}: damaged: part {self.info.name}: "
-                    f"{missing_file(self._prefix, f'{array}/{chunk_keys(array, 1)[0]}')}; "
-                    f"{part_repair(self._loc, self.info.name)}"
-                )
+                raise lost_files(self._loc, self.info.name, [chunk])
             if isinstance(blob, BaseException):
                 raise damaged(f"{where} cannot be read", blob)
             try:
@@ -379,19 +365,14 @@ class PartReader:
         """The part's zarr array ``name`` (the raster, or a sharded ground-truth array),
         its length checked and, on first use, the presence of its chunks (zarr would
         read a lost chunk as its fill value)."""
-        if name not in self._present:
-            keys = [
-                f"{name}/{c}"
-                for c in chunk_keys(name, self._length(PART_ARRAYS[name][0]), self._shard_samples)
-            ]
-            missing = [k for k in keys if not self._loc.exists(f"{self._prefix}/{k}")]
-            if missing:
-                raise DamagedStoreError(
-                    f"{self._loc.url}: damaged: part {self.info.name}: "
-                    + "; ".join(missing_file(self._prefix, k) for k in missing[:5])
-                    + f"; {part_repair(self._loc, self.info.name)}"
-                )
-            self._present.add(name)
+        arr = self._arrays.get(name)
+        if arr is not None:
+            return arr
+        level = PART_ARRAYS[name][0]
+        keys = [f"{name}/{c}" for c in chunk_keys(name, self._length(level), self._shard_samples)]
+        missing = [k for k in keys if not self._loc.exists(f"{self._prefix}/{k}")]
+        if missing:
+            raise lost_files(self._loc, self.info.name, missing)
         where = f"{self._loc.url}: {self._prefix}/{name}"
         if self._zstore is None:
             self._zstore = self._loc.zarr_store(read_only=True)
@@ -399,12 +380,12 @@ class PartReader:
             arr = zarr.open_array(self._zstore, path=f"{self._prefix}/{name}", mode="r")
         except Exception as exc:
             raise damaged(f"{where}/zarr.json is unreadable", exc) from exc
-        want = self._length(PART_ARRAYS[name][0])
+        want = self._length(level)
         if not arr.shape or arr.shape[0] != want:
             raise DamagedStoreError(
-                f"{where}: shape {arr.shape}, where the part's zarr.json says {want} "
-                f"{PART_ARRAYS[name][0]}s"
+                f"{where}: shape {arr.shape}, where the part's zarr.json says {want} {level}s"
             )
+        self._arrays[name] = arr
         return arr
 
     def fields(self) -> dict[str, np.ndarray]:

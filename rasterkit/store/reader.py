@@ -192,6 +192,15 @@ class Store:
         """Bytes the store occupies on storage (all files under its root)."""
         return self._loc.du("")
 
+    def recorded_size(self) -> tuple[int, int] | None:
+        """(bytes, files) of the store's parts as recorded when each was committed (no
+        listing: ``rasterkit info`` on a bucket costs no request for it), or None where
+        the store is not finalized or its root predates these records."""
+        entries = self._attrs.get("parts", []) if self._attrs.get("finalized") else None
+        if entries is None or not all("bytes" in e and "files" in e for e in entries):
+            return None
+        return sum(int(e["bytes"]) for e in entries), sum(int(e["files"]) for e in entries)
+
     def n_files(self) -> int:
         """Number of files (objects) under the store's root."""
         return self._loc.count_files("")

@@ -51,6 +51,7 @@ from rasterkit.store.format import (
     committed_part,
     committed_parts,
     pack_records,
+    part_info,
     part_meta_key,
     raster_array,
     read_root_attrs,
@@ -60,7 +61,7 @@ from rasterkit.store.format import (
     zarr_compressors,
 )
 from rasterkit.store.location import Location
-from rasterkit.store.verify import MANIFEST_KEY, build_manifest, manifest_entry
+from rasterkit.store.verify import MANIFEST_KEY, build_manifest, manifest_entry, read_manifest
 
 __all__ = ["PartWriter", "StoreWriter", "create_store", "write_part"]
 
@@ -153,10 +154,9 @@ class StoreWriter:
         again replaces its entries. Raises :class:`StoreError` if the part is not
         committed.
         """
-        info = committed_part(self._loc, part_name)
-        if info is None:
+        entry = _part_entry(self._loc, part_name)
+        if entry is None:
             raise StoreError(f"{self.url}: part {part_name!r} is not committed")
-        entry = {"name": part_name, "samples": info.n_samples, "scenes": info.n_scenes}
         parts = [p for p in self._attrs.get("parts", []) if p["name"] != part_name]
         parts.append(entry)
         self._attrs["parts"] = sorted(parts, key=lambda p: p["name"])
@@ -383,14 +383,44 @@ def _check_resume(
             )
 
 
+def _part_entry(loc: Location, name: str) -> dict[str, Any] | None:
+    """The root's ``parts`` entry of committed part ``name`` (None if it is not
+    committed): its counts, and the bytes and files it holds (from its manifest), so
+    that ``rasterkit info`` need not list the store."""
+    try:
+        blob = loc.read(part_meta_key(name))
+    except (FileNotFoundError, NotADirectoryError):
+        return None
+    info = part_info(name, blob)
+    if info is None:
+        return None
+    try:
+        files = read_manifest(json.loads(blob)["attributes"]) or {}
+    except ValueError:
+        files = {}
+    return {
+        "name": name,
+        "samples": info.n_samples,
+        "scenes": info.n_scenes,
+        "bytes": len(blob) + sum(size for size, _ in files.values()),
+        "files": 1 + len(files),
+    }
+
+
 def _reconcile_parts(loc: Location, attrs: dict[str, Any]) -> None:
     """Make the root ``parts`` list equal the committed parts on storage."""
     committed = committed_parts(loc)
     names = {p.name for p in committed}
-    known = {p["name"] for p in attrs.get("parts", [])}
-    attrs["parts"] = [
-        {"name": p.name, "samples": p.n_samples, "scenes": p.n_scenes} for p in committed
-    ]
+    old = {p["name"]: p for p in attrs.get("parts", [])}
+    known = set(old)
+    entries = []
+    for p in committed:
+        entry = old.get(p.name)
+        if entry is None or (entry["samples"], entry["scenes"]) != (p.n_samples, p.n_scenes):
+            entry = _part_entry(loc, p.name)
+        if entry is not None:
+            entries.append(entry)
+    attrs["parts"] = entries
     attrs["sources"] = [s for s in attrs.get("sources", []) if s.get("part") in names]
     have_source = {s.get("part") for s in attrs["sources"]}
     for p in committed:

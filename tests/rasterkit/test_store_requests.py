@@ -158,3 +158,24 @@ def test_conversion_through_an_object_store_equals_the_local_one(tmp_path, laten
     again = rks.open_store(remote)
     assert np.array_equal(again.get_batch(range(len(again)))["raster"], want["raster"])
     assert rks.verify_store(remote).ok
+
+
+def test_info_reads_small_fields_only_and_sizes_from_the_root(tiny, tmp_path, latency):
+    from click.testing import CliRunner
+
+    from rasterkit_cli.rasterkit import main as cli
+
+    url, _ = _store(tiny, tmp_path / "s.zarr", 6)
+    store = rks.open_store(url)
+    listed = store.nbytes_on_disk(), store.n_files()
+    root_files = [tmp_path / "s.zarr" / "zarr.json", tmp_path / "s.zarr" / "parts" / "zarr.json"]
+    # the parts' files as recorded at commit, and the two group files, are all there is
+    assert store.recorded_size() == (
+        listed[0] - sum(f.stat().st_size for f in root_files),
+        listed[1] - 2,
+    )
+    result, cost = _counted(lambda: CliRunner().invoke(cli, ["info", url]))
+    assert result.exit_code == 0, result.output
+    assert "as recorded at commit" in result.output
+    # open (the root, one listing), then a marker and two records a part: no other listing
+    assert cost == {"read": 1 + 3 * 6, "list": 1, "total": 2 + 3 * 6}
