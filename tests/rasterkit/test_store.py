@@ -190,11 +190,15 @@ def test_attributes_round_trip(tiny, three_parts):
     assert attrs["raster_shape"] == [tiny.C, tiny.H, tiny.W]
     assert attrs["options"] == {"selection": "test"}
     assert attrs["created"] and attrs["finalized"]
-    assert attrs["parts"] == [
+    assert [{k: p[k] for k in ("name", "samples", "scenes")} for p in attrs["parts"]] == [
         {"name": "00000", "samples": 5, "scenes": 2},
         {"name": "00001", "samples": 0, "scenes": 0},
         {"name": "00002", "samples": 2 * tiny.SHARD + 3, "scenes": 4},
     ]
+    for entry in attrs["parts"]:  # the part's files, as recorded at its commit
+        files = [f for f in (path / "parts" / entry["name"]).rglob("*") if f.is_file()]
+        assert entry["files"] == len(files)
+        assert entry["bytes"] == sum(f.stat().st_size for f in files)
     assert [s["part"] for s in attrs["sources"]] == ["00000", "00001", "00002"]
     assert attrs["sources"][2] == {
         "path": "src-00002",
