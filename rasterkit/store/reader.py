@@ -326,7 +326,8 @@ class Store:
         """The compressed inner chunks of samples ``indices`` as stored (None for an
         empty chunk). The shard indices not yet known are read first, then every
         chunk, each step in one batch (local: positional reads; fsspec: one
-        concurrent ``cat_ranges``), so a batch costs about one round trip."""
+        concurrent ``cat_ranges``): a batch costs one round trip, two while its shard
+        indices are being learnt."""
         return self._read_chunks([self._locate(self._norm(i)) for i in indices])
 
     def _read_chunks(
@@ -346,13 +347,15 @@ class Store:
         cold = [p for p in by_part if load and not self._part(p).loaded]
         if need or cold:
             self._fetch(cold, need)
-        ranges = [rasters[p].chunk_range(j) for p, j in located]
-        wanted = [k for k, r in enumerate(ranges) if r is not None]
+        wanted = []  # (position, range) of the chunks that are not empty
+        for k, (p, j) in enumerate(located):
+            r = rasters[p].chunk_range(j)
+            if r is not None:
+                wanted.append((k, r))
         out: list[bytes | None] = [None] * len(located)
-        blobs = read_ranges(self._loc, self._fds, [ranges[k] for k in wanted])  # type: ignore[misc]
-        for k, blob in zip(wanted, blobs):
+        for (k, r), blob in zip(wanted, read_ranges(self._loc, self._fds, [r for _, r in wanted])):
             p, j = located[k]
-            out[k] = rasters[p].checked(j, ranges[k], blob)  # type: ignore[arg-type]
+            out[k] = rasters[p].checked(j, r, blob)
         return out
 
     def compressed_rasters(self) -> CompressedRasters | None:

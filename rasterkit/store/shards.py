@@ -1,17 +1,17 @@
 """A hand-written decoder of zarr v3 sharded raster arrays.
 
 zarr indexing costs several times the decompression when a reader wants one sample
-of a shard. :class:`ShardedRaster` reads a raster array's ``zarr.json`` and, for the
-layouts rasterkit writes (and close variants: see docs/store-format.md, "Reading"),
+of a shard. :class:`ShardedRaster` takes a raster array's ``zarr.json`` (the reader
+derives it from the root attributes: :func:`rasterkit.store.format.raster_meta`) and
 knows where each sample's inner chunk lies in its shard file and decodes it with
-numcodecs straight into the caller's buffer. It does no I/O itself: the reader
-(:mod:`rasterkit.store.parts`) fetches the bytes. Arrays it cannot decode raise
-:class:`Unsupported`, and the reader falls back to zarr for them.
+numcodecs straight into the caller's buffer, after checking that the chunk's header
+states the raster's size. It does no I/O itself: the reader
+(:mod:`rasterkit.store.parts`) fetches the bytes. A layout it does not handle raises
+:class:`Unsupported` (see docs/store-format.md, "Reading").
 """
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable, Mapping
 from typing import Any
 
@@ -26,8 +26,9 @@ from rasterkit.errors import StoreError
 __all__ = ["ShardedRaster", "Unsupported", "make_decoder"]
 
 
-class Unsupported(Exception):
-    """A raster array whose layout or codecs the direct decoder does not handle."""
+class Unsupported(StoreError):
+    """A raster array whose layout or codecs the direct decoder does not handle (none
+    that a rasterkit writer makes: the reader derives the layout from the root)."""
 
 
 def make_decoder(
@@ -115,9 +116,6 @@ class ShardedRaster:
         self.n = shape[0]
         self.item_shape = tuple(shape[1:])
         self.fill_value = int(meta.get("fill_value") or 0)
-        #: What decoding an inner chunk depends on: equal for two arrays means one
-        #: decoder serves both.
-        self.chunk_format = (json.dumps(inner_codecs, sort_keys=True), self.fill_value)
         self._key = _shard_key_function(meta, prefix, len(shape))
 
     def shard_key(self, shard: int) -> str:

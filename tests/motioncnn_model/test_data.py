@@ -140,6 +140,26 @@ def test_loader_batches_equal_direct_reads(full_store, transport: str, workers: 
         assert np.array_equal(b["future_valid"].numpy(), ref["future_valid"])
 
 
+@pytest.mark.parametrize(("transport", "workers"), [("auto", 2), ("packed", 1)])
+def test_loader_reads_a_store_on_an_object_store(full_store, transport: str, workers: int) -> None:
+    """Through the latency test file system (rasterkit's object-store paths): the
+    compressed chunks travel from every location, and the batches equal local reads."""
+    ds = MotionDataset(f"latency://{full_store}")
+    local = MotionDataset(full_store)
+    sampler = EpochBatchSampler(len(ds), 12, seed=3, drop_last=False)
+    loader = BatchLoader(
+        ds, sampler, device="cpu", num_workers=workers, transport=transport, normalize=False
+    )
+    assert loader.transport == ("compressed" if transport == "auto" else transport)
+    got = list(loader)
+    loader.close()
+    assert sum(len(b["index"]) for b in got) == len(ds)
+    for b in got:
+        ref = direct(local, b["index"].numpy())
+        assert np.array_equal(b["raster"].numpy(), ref["raster"])
+        assert np.array_equal(b["future_xy"].numpy(), ref["future_xy"])
+
+
 def test_loader_auto_uses_compressed_chunks_for_local_stores(small_store) -> None:
     ds = MotionDataset(small_store)
     loader = BatchLoader(ds, EpochBatchSampler(len(ds), 4), device="cpu")
