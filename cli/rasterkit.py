@@ -54,7 +54,7 @@ single_thread_environment()
 # The conversion options are declared once, in ConvertOptions and SpecOptions; `convert`'s
 # click options are made from them (rasterkit_cli.options.config_options), so they are
 # needed here.
-from rasterkit.convert import ConvertOptions  # noqa: E402
+from rasterkit.convert import ConvertOptions, ShardError  # noqa: E402
 from rasterkit.presets import ParamSyntaxError, SpecOptions  # noqa: E402
 from rasterkit_cli.options import config_options  # noqa: E402
 
@@ -231,6 +231,10 @@ def convert(
                 f"{exc.url} already exists: add --overwrite to replace it or --resume to "
                 "continue the conversion that wrote it"
             ) from None
+        except ShardError as exc:
+            if _AS_PROGRAM:
+                click.echo(f"to continue: {_continue_command(exc.resume_options)}", err=True)
+            raise click.ClickException(str(exc)) from None
         except (RasterkitError, ValueError) as exc:
             raise click.ClickException(str(exc)) from None
         except OSError as exc:  # e.g. the output is not writable, or its credentials fail
@@ -245,6 +249,14 @@ def convert(
         raise click.exceptions.Exit(128 + signum)
     if not quiet:
         _print_summary(summary)
+
+
+def _continue_command(options: tuple[str, ...]) -> str:
+    """This command line, as it continues a run: without ``--overwrite`` (which would
+    throw the committed parts away) and with ``options`` added where missing."""
+    args = [a for a in sys.argv[1:] if a != "--overwrite"]
+    args += [o for o in options if o not in args]
+    return shlex.join(["rasterkit", *args])
 
 
 def _committed_parts(output: str) -> int:
@@ -527,6 +539,10 @@ def _info_report(store: Store, store_path: str) -> dict[str, Any]:
     direct = store.compressed_rasters() is not None
     recorded = store.recorded_size()
     size, files = recorded if recorded else (store.nbytes_on_disk(), store.n_files())
+    repairs: Counter = Counter()
+    for source in attrs.get("sources", []):
+        for fix in source.get("repairs", []):
+            repairs[fix["kind"]] += int(fix["states"])
     return {
         "store": store_path,
         "samples": n,
@@ -538,6 +554,7 @@ def _info_report(store: Store, store_path: str) -> dict[str, Any]:
         "layers": attrs.get("raster", {}).get("layers"),
         "options": attrs.get("options"),
         "sources": attrs.get("sources", []),
+        "repairs": dict(sorted(repairs.items())),
         "bytes_on_disk": size,
         "files": files,
         "size_recorded": recorded is not None,
@@ -567,6 +584,9 @@ def _print_info(report: dict[str, Any]) -> None:
         click.echo(f"  layer     {name} ({len(layer.get('channels', []))} ch): {params}")
     opts = report["options"] or {}
     click.echo(f"selection   {opts.get('selection')}, limit {opts.get('limit')}")
+    if report["repairs"]:
+        fixed = ", ".join(f"{n} {kind}" for kind, n in report["repairs"].items())
+        click.echo(f"repaired    {fixed} (known defects of the data; each in its source below)")
     size, files = report["bytes_on_disk"], report["files"]
     per = size / n if n else 0
     how = "parts, as recorded at commit" if report["size_recorded"] else "listed"

@@ -58,6 +58,7 @@ from rasterkit.executors import (
 from rasterkit.options import DeclaredOption, declared_options, option
 from rasterkit.presets import RasterSpec
 from rasterkit.rasterize import Rasterizer
+from rasterkit.repair import repair_scene
 from rasterkit.samples import SELECTIONS, scene_arrays, scene_samples
 from rasterkit.scene import Scene
 from rasterkit.store import (
@@ -214,10 +215,13 @@ class ShardResult:
     peak_rss_mb: float = 0.0
     #: The shard's record format, where it is recorded (:meth:`ShardFormat.provenance`).
     input: dict[str, str] = field(default_factory=dict)
+    #: Known defects repaired (:mod:`rasterkit.repair`), one entry per record and kind.
+    repairs: list[dict[str, Any]] = field(default_factory=list)
 
     def source_info(self) -> dict[str, Any]:
-        """The provenance recorded for this shard in the store's attributes."""
-        return {
+        """The provenance recorded for this shard in the store's attributes (with
+        ``repairs`` where a defect was repaired)."""
+        info = {
             "path": self.source,
             "size": self.source_bytes,
             "records": self.records,
@@ -225,10 +229,20 @@ class ShardResult:
             "skipped": self.skipped,
             **self.input,
         }
+        if self.repairs:
+            info["repairs"] = self.repairs
+        return info
 
 
 class ShardError(RasterkitError):
-    """A shard that could not be converted; its part was not written."""
+    """Shards that could not be converted; their parts were not written.
+
+    ``resume_options`` are the options that continue the run (``--resume``, and
+    ``--skip-bad-records`` where bad records failed shards and were not skipped)."""
+
+    def __init__(self, message: str, resume_options: tuple[str, ...] = ("--resume",)):
+        super().__init__(message)
+        self.resume_options = resume_options
 
 
 def _source_size(source: str) -> int | None:
@@ -322,7 +336,9 @@ def _convert_records(
             break
         result.records += 1
         progress.add(records=1)
-        scene = _parse_or_skip(raw, task.source, index, options, skipped, result.warnings, shard)
+        scene = _parse_or_skip(
+            raw, task.source, index, options, skipped, result.warnings, shard, result.repairs
+        )
         if scene is None:
             continue
         t2 = time.perf_counter()
@@ -353,19 +369,24 @@ def _parse_or_skip(
     skipped: Counter,
     warnings: list[str],
     shard: ShardFormat | None = None,
+    repairs: list[dict[str, Any]] | None = None,
 ) -> Scene | None:
-    """The record's scene, checked against ``options.limits``
-    (:func:`~rasterkit.validate.validate_scene`); None for a bad record (one that does
-    not parse or breaks a limit) skipped by ``skip_bad_records`` (counted in
-    ``skipped`` by error class, the first 20 messages kept in ``warnings``). Broken
-    framing always raises. ``shard`` holds the shard's record format from record to record (see
+    """The record's scene, its known defects repaired (:func:`~rasterkit.repair.
+    repair_scene`, each repair appended to ``repairs``) and checked against
+    ``options.limits`` (:func:`~rasterkit.validate.validate_scene`); None for a bad
+    record (one that does not parse or breaks a limit) skipped by
+    ``skip_bad_records`` (counted in ``skipped`` by error class, the first 20
+    messages kept in ``warnings``). Broken framing always raises. ``shard`` holds the
+    shard's record format from record to record (see
     :class:`~rasterkit.womd.formats.ShardFormat`); without it the record is read in
     ``options.input_format`` on its own (``auto``: detected)."""
     if shard is None:
         shard = ShardFormat(options.input_format, version=options.version, source=source)
     try:
-        scene = shard.parse(raw, index)
+        scene, fixed = repair_scene(shard.parse(raw, index), options.limits, options.selection)
         validate_scene(scene, options.limits, source=source, index=index)
+        if repairs is not None:
+            repairs.extend(r.to_dict(index) for r in fixed)
         return scene
     except CorruptRecordError:
         raise
@@ -393,7 +414,12 @@ class ConvertSummary:
     seconds: float = 0.0
     stage_seconds: Counter = field(default_factory=Counter)
     failures: list[str] = field(default_factory=list)
+    #: The exceptions behind :attr:`failures`, in the same order.
+    errors: list[BaseException] = field(default_factory=list)
     results: list[ShardResult] = field(default_factory=list)
+
+    #: Repairs spelled out in :meth:`lines` (the rest are counted).
+    SHOWN_REPAIRS = 10
 
     def add(self, result: ShardResult) -> None:
         """Count in a converted shard."""
@@ -419,6 +445,14 @@ class ConvertSummary:
             out.append(
                 "skipped: " + ", ".join(f"{k}: {v}" for k, v in sorted(self.skipped.items()))
             )
+        repairs = [(r.source, fix) for r in self.results for fix in r.repairs]
+        for source, fix in repairs[: self.SHOWN_REPAIRS]:
+            out.append(
+                f"repaired: {fix['states']} {fix['kind']} in shard {source} record "
+                f"{fix['record']} (agents {', '.join(map(str, fix['object_ids']))})"
+            )
+        if len(repairs) > self.SHOWN_REPAIRS:
+            out.append(f"repaired: and {len(repairs) - self.SHOWN_REPAIRS} more (rasterkit info)")
         total = self.stage_seconds.get("total", 0.0)
         if total > 0:
             split = ", ".join(
@@ -500,13 +534,7 @@ def convert(
         summary.seconds = time.perf_counter() - t0
         _stop_point(stop, output, len(sources))
         if summary.failures:
-            others = len(summary.failures) < len(tasks) or summary.shards_resumed
-            raise ShardError(
-                f"{len(summary.failures)} of {len(tasks)} shards failed:\n  "
-                + "\n  ".join(summary.failures)
-                + ("\nThe other shards are committed" if others else "\nNothing was committed")
-                + "; fix or skip the input, then rerun with --resume."
-            )
+            raise _shard_error(summary, len(tasks), options)
         writer.finalize()
         _stop_point(stop, output, len(sources))
     return summary
@@ -533,6 +561,7 @@ def _run_tasks(
                 output_error = outcome
                 stop.set()
             summary.failures.append(_describe_failure(task, outcome))
+            summary.errors.append(outcome)
         else:
             result = outcome
             writer.record_part(task.part, result.source_info())
@@ -599,6 +628,8 @@ def _open_output(
         raster_codec=options.raster_codec,
         shard_samples=options.shard_samples,
         raster_shape=(len(spec_dict["channel_names"]), *options.spec.geometry.image_size[::-1]),
+        # skipping bad records in a resumed run changes no committed part (they had none)
+        may_enable=("skip_bad_records",),
     )
     return writer
 
@@ -620,6 +651,34 @@ def _pending_tasks(
             continue
         tasks.append(ShardTask(source, i, name, writer.url, spec_dict, task_options))
     return tasks
+
+
+def _shard_error(summary: ConvertSummary, n_tasks: int, options: ConvertOptions) -> ShardError:
+    """The error that ends a run in which shards failed: each failed shard with its
+    reason, what was committed, and what continues the run."""
+    others = len(summary.failures) < n_tasks or summary.shards_resumed
+    bad = sum(
+        1
+        for e in summary.errors
+        if isinstance(e, RecordError) and not isinstance(e, CorruptRecordError)
+    )
+    if bad and not options.skip_bad_records:
+        how = (
+            f"{bad} of them for a bad record: rerun with --resume --skip-bad-records to "
+            "skip such records (each counted in the summary), or fix the input and rerun "
+            "with --resume"
+        )
+        resume: tuple[str, ...] = ("--resume", "--skip-bad-records")
+    else:
+        how = "fix the input (or leave the shard out), then rerun with --resume"
+        resume = ("--resume",)
+    return ShardError(
+        f"{len(summary.failures)} of {n_tasks} shards failed:\n  "
+        + "\n  ".join(summary.failures)
+        + ("\nThe other shards are committed" if others else "\nNothing was committed")
+        + f"; {how}.",
+        resume,
+    )
 
 
 def _describe_failure(task: ShardTask, exc: BaseException) -> str:

@@ -201,6 +201,7 @@ def create_store(
     raster_codec: str | Mapping[str, Any] = DEFAULT_RASTER_CODEC,
     shard_samples: int = DEFAULT_SHARD_SAMPLES,
     raster_shape: Sequence[int] | None = None,
+    may_enable: Sequence[str] = (),
 ) -> StoreWriter:
     """Create (or resume) a store and return the coordinator's :class:`StoreWriter`.
 
@@ -209,8 +210,10 @@ def create_store(
     committed parts, remove stale temporary and uncommitted parts, record committed
     parts the root attributes missed). Resuming checks that the stored raster spec,
     channel names, raster codec and shard size equal the new ones and raises
-    :class:`StoreError` otherwise. ``raster_shape`` (C, H, W) defaults to the number
-    of channel names and the spec's ``geometry.image_size`` (width, height).
+    :class:`StoreError` otherwise, and so do the ``options``, but for the keys in
+    ``may_enable``, which a resume may turn from false to true (the stored options
+    then say true). ``raster_shape`` (C, H, W) defaults to the number of channel names
+    and the spec's ``geometry.image_size`` (width, height).
     """
     if overwrite and resume:
         raise StoreError("pass overwrite=True or resume=True, not both")
@@ -230,7 +233,9 @@ def create_store(
     exists = loc.exists("zarr.json")
     if exists and resume:
         new_options = None if options is None else _jsonable(dict(options), "options")
-        return _resume(loc, spec, names, shape, codec, int(shard_samples), new_options)
+        return _resume(
+            loc, spec, names, shape, codec, int(shard_samples), new_options, set(may_enable)
+        )
     if exists and not overwrite:
         raise StoreExistsError(
             f"{loc.url} already exists; pass overwrite=True to replace it or resume=True "
@@ -328,12 +333,17 @@ def _resume(
     codec: dict[str, Any],
     shard_samples: int,
     options: dict[str, Any] | None,
+    may_enable: set[str],
 ) -> StoreWriter:
     """Continue the existing store at ``loc``: check it matches (before anything is
     changed: a refused resume leaves the store as it was), drop stale parts, record
-    committed parts the root attributes missed."""
+    committed parts the root attributes missed and the options enabled now."""
     attrs = read_root_attrs(loc)
-    _check_resume(loc, attrs, spec, names, shape, codec, shard_samples, options)
+    old = attrs.get("options") or {}
+    enabled = {k: options[k] for k in may_enable if options and options.get(k) and not old.get(k)}
+    checked = None if options is None else {**options, **{k: old.get(k) for k in enabled}}
+    _check_resume(loc, attrs, spec, names, shape, codec, shard_samples, checked)
+    attrs["options"] = {**old, **enabled}
     for key in _stale_parts(loc):
         loc.remove(key)
     _reconcile_parts(loc, attrs)

@@ -63,9 +63,8 @@ def new_store(path, **kw) -> rks.StoreWriter:
     """A store writer for ``SPEC`` at ``path``, in shards of ``SHARD`` samples unless
     ``shard_samples`` is given (other keywords go to ``create_store``)."""
     kw.setdefault("shard_samples", SHARD)
-    return rks.create_store(
-        path, raster_spec=SPEC, channel_names=CHANNELS, options={"selection": "test"}, **kw
-    )
+    kw.setdefault("options", {"selection": "test"})
+    return rks.create_store(path, raster_spec=SPEC, channel_names=CHANNELS, **kw)
 
 
 def write_parts(writer: rks.StoreWriter, parts: dict[str, tuple[int, int, int]]) -> dict:
