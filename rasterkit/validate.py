@@ -34,7 +34,8 @@ Why: WOMD's positions are metres in a local frame of each scenario's map region
 than a metropolitan area across and 12 times the largest value seen, and float32
 still resolves 8 mm there (1 m at 1e7). Boxes must have a positive size (WOMD has
 at least one known negative length, waymo-open-dataset issue #543, a labelling
-mistake: such a scene is rejected, or skipped with ``skip_bad_records``); 50 m is
+mistake, which :mod:`rasterkit.repair` turns into its absolute value before this
+check runs); 50 m is
 twice the longest road vehicle in the WOMD cities. WOMD headings are not wrapped to
 [-pi, pi]: a parked car's constant yaw of 10.19 rad (pi + 1.1 turns) occurs in the
 Scenario record, and steps jump by 2 pi; 8 pi allows four whole turns either way.
