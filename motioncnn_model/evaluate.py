@@ -25,7 +25,7 @@ import dataclasses
 import json
 import math
 import os
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -194,17 +194,38 @@ class Predictions:
         return {key: i for i, key in enumerate(self.ids())}
 
     def _check_unique(self) -> None:
-        seen: dict[tuple[str, int], int] = {}
-        dups: list[tuple[str, int]] = []
-        for key in self.ids():
-            if key in seen:
-                dups.append(key)
-            seen[key] = 1
+        dups = duplicate_pairs(self.ids())
         if dups:
             raise ValueError(
                 f"{len(dups)} (scenario_id, object_id) pairs appear more than once in the "
                 f"predictions, e.g. {dups[:_SHOW]}"
             )
+
+
+def duplicate_pairs(keys: Sequence[tuple[str, int]]) -> list[tuple[str, int]]:
+    """The (scenario_id, object_id) pairs of ``keys`` that appear more than once, each
+    once, in order of first repetition: the same agent twice, which metrics, predictions
+    and submissions (keyed on the pair) cannot tell apart."""
+    seen: set[tuple[str, int]] = set()
+    dups: dict[tuple[str, int], None] = {}
+    for key in keys:
+        if key in seen:
+            dups[key] = None
+        seen.add(key)
+    return list(dups)
+
+
+def refuse_duplicate_samples(fields: Mapping[str, np.ndarray], what: str) -> None:
+    """Raise :class:`PredictionMismatchError` if samples ``fields`` (``scenario_id``,
+    ``object_id``) hold one agent twice (e.g. a shard converted twice); ``what`` says
+    what cannot go on, for the message."""
+    keys = list(zip(fields["scenario_id"].tolist(), fields["object_id"].tolist()))
+    dups = duplicate_pairs(keys)
+    if dups:
+        raise PredictionMismatchError(
+            f"the input holds {len(dups)} (scenario_id, object_id) pairs more than once, "
+            f"e.g. {dups[:_SHOW]} (the same scenes converted twice?): {what}"
+        )
 
 
 def subsample_2hz(trajectories: np.ndarray) -> np.ndarray:
@@ -264,14 +285,10 @@ def plan_evaluation(
     """
     preds = Predictions.load(predictions)
     fields = store.sample_fields
+    refuse_duplicate_samples(fields, "its samples cannot be matched to predictions")
     sample_keys = list(zip(fields["scenario_id"].tolist(), fields["object_id"].tolist()))
     rows = preds.row_index()
     store_keys = set(sample_keys)
-    if len(store_keys) != len(sample_keys):
-        raise PredictionMismatchError(
-            "the store holds the same (scenario_id, object_id) more than once; "
-            "its samples cannot be matched to predictions"
-        )
     missing = [key for key in sample_keys if key not in rows]
     extra = [key for key in preds.ids() if key not in store_keys]
     if missing or extra:

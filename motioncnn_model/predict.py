@@ -35,6 +35,7 @@ import numpy as np
 import torch
 
 from motioncnn_model.augment import FrameAugment
+from motioncnn_model.evaluate import refuse_duplicate_samples
 from motioncnn_model.inputs import InputLike, open_dataset
 from motioncnn_model.loader import BatchLoader, resolve_device
 from motioncnn_model.sampler import EpochBatchSampler
@@ -115,6 +116,7 @@ def predict(
     """
     dataset = open_dataset(stores, shard_options, workers=max(1, num_workers))
     check_inputs_match(model, dataset.channel_names)
+    refuse_duplicate_samples(dataset.fields, "their predictions could not be told apart")
     dev = resolve_device(device)
     use_amp = dev.type == "cuda" if amp is None else bool(amp)
     model = model.to(dev)

@@ -64,7 +64,13 @@ from rasterkit.store.format import (
 )
 from rasterkit.store.reader import CompressedRasters, Store, open_store
 from rasterkit.store.verify import VerifyReport, verify_store
-from rasterkit.store.writer import PartWriter, StoreWriter, create_store, write_part
+from rasterkit.store.writer import (
+    DuplicateScenarioWarning,
+    PartWriter,
+    StoreWriter,
+    create_store,
+    write_part,
+)
 
 __all__ = [
     "COMPLETE_KEY",
@@ -78,6 +84,7 @@ __all__ = [
     "TMP_PREFIX",
     "CompressedRasters",
     "DamagedStoreError",
+    "DuplicateScenarioWarning",
     "FieldSpec",
     "PartWriter",
     "Store",

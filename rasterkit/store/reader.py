@@ -287,6 +287,18 @@ class Store:
             self._sample_fields = out
         return self._sample_fields
 
+    def duplicate_scenarios(self) -> dict[str, list[str]]:
+        """Scenario ids that more than one scene of the store holds, with the parts that
+        hold them (a part twice where it holds one twice): the same scenes converted
+        twice, e.g. a shard given under two names, or overlapping splits. One pass over
+        the parts' small fields (batched)."""
+        self._load(range(len(self._parts)))
+        where: dict[str, list[str]] = {}
+        for p, info in enumerate(self._parts):
+            for sid in self._part(p).scenes()["scenario_id"].tolist():
+                where.setdefault(sid, []).append(info.name)
+        return {sid: parts for sid, parts in where.items() if len(parts) > 1}
+
     def _dims(self) -> dict[str, int]:
         c, h, w = self.raster_shape
         return {"C": c, "H": h, "W": w, "A": int(self._attrs.get("n_agent_slots", N_AGENT_SLOTS))}

@@ -21,6 +21,7 @@ import datetime as _dt
 import json
 import os
 import uuid
+import warnings
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -28,7 +29,7 @@ import google_crc32c
 import numpy as np
 import zarr
 
-from rasterkit.errors import StoreError, StoreExistsError
+from rasterkit.errors import RasterkitWarning, StoreError, StoreExistsError
 from rasterkit.store.format import (
     DEFAULT_RASTER_CODEC,
     DEFAULT_SHARD_SAMPLES,
@@ -63,7 +64,7 @@ from rasterkit.store.format import (
 from rasterkit.store.location import Location
 from rasterkit.store.verify import MANIFEST_KEY, build_manifest, manifest_entry, read_manifest
 
-__all__ = ["PartWriter", "StoreWriter", "create_store", "write_part"]
+__all__ = ["DuplicateScenarioWarning", "PartWriter", "StoreWriter", "create_store", "write_part"]
 
 
 def _rasterkit_version() -> str:
@@ -187,7 +188,35 @@ class StoreWriter:
         self._attrs["totals"] = totals
         self._attrs["finalized"] = _now()
         _write_root_attrs(self._loc, self._attrs)
+        _warn_duplicate_scenarios(self._loc.url)
         return dict(totals)
+
+
+class DuplicateScenarioWarning(RasterkitWarning):
+    """A finished store holds one scenario in more than one scene (the same scenes
+    converted twice): its samples would be trained on twice and cannot be predicted
+    or evaluated apart."""
+
+
+def _warn_duplicate_scenarios(url: str) -> None:
+    """Warn (:class:`DuplicateScenarioWarning`) naming the scenarios that the finished
+    store at ``url`` holds more than once, and their parts."""
+    from rasterkit.store.reader import open_store
+
+    try:
+        dups = open_store(url).duplicate_scenarios()
+    except StoreError:  # damaged: its next open says so, in words
+        return
+    if dups:
+        shown = "; ".join(f"{sid} in parts {', '.join(p)}" for sid, p in list(dups.items())[:5])
+        more = f"; and {len(dups) - 5} more" if len(dups) > 5 else ""
+        warnings.warn(
+            DuplicateScenarioWarning(
+                f"{url}: {len(dups)} scenarios appear in more than one scene: {shown}{more} "
+                "(the same input converted twice?); predict and evaluate refuse such a store"
+            ),
+            stacklevel=3,
+        )
 
 
 def create_store(

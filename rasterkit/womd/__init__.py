@@ -71,6 +71,7 @@ from rasterkit.womd.tf_reader import (
     tf_parse_scene,
 )
 from rasterkit.womd.tfrecord import (
+    DuplicateInputError,
     NoInputError,
     TFRecordWriter,
     count_records,
@@ -83,6 +84,7 @@ from rasterkit.womd.tfrecord import (
 
 __all__ = [
     "ROADGRAPH_SAMPLES",
+    "DuplicateInputError",
     "FeatureError",
     "FeatureKindError",
     "FeatureLengthError",

@@ -48,6 +48,16 @@ class NoInputError(RasterkitError, FileNotFoundError):
     """An input path, glob, directory or URL that matches no file."""
 
 
+class DuplicateInputError(RasterkitError, ValueError):
+    """A shard given twice: by two inputs (or one input twice), or as two files of the
+    same content (a copy); its scenes would be converted, trained on and predicted
+    twice."""
+
+
+#: Bytes of a shard's start and end that, with its size, tell copies apart.
+_DIGEST_BYTES = 1 << 16
+
+
 def masked_crc32c(data: bytes | bytearray | memoryview) -> int:
     """The TFRecord masked CRC-32C of ``data``."""
     crc = google_crc32c.value(data)
@@ -153,14 +163,78 @@ def resolve_inputs(inputs: Iterable[str | os.PathLike[str]] | str | os.PathLike[
     """
     if isinstance(inputs, (str, os.PathLike)):
         inputs = [inputs]
-    resolved: set[str] = set()
+    origin: dict[str, str] = {}  # shard -> the input that gave it
     for raw in inputs:
         item = os.fspath(raw)
         found = _resolve_url(item) if is_url(item) else _resolve_local(item)
         if not found:
             raise NoInputError(_nothing_found(item))
-        resolved.update(found)
-    return sorted(resolved)
+        for shard in found:
+            if shard in origin:
+                by = (
+                    f"by {item!r} twice"
+                    if origin[shard] == item
+                    else (f"by {origin[shard]!r} and by {item!r}")
+                )
+                raise DuplicateInputError(f"{shard} is given twice ({by}); give each shard once")
+            origin[shard] = item
+    shards = sorted(origin)
+    _refuse_copies(shards)
+    return shards
+
+
+def _refuse_copies(shards: list[str]) -> None:
+    """Raise :class:`DuplicateInputError` naming two shards of the same content: the
+    same size, and the same first and last 64 KiB (read only where sizes agree)."""
+    by_size: dict[int, list[str]] = {}
+    for shard, size in zip(shards, _sizes(shards)):
+        if size is not None:
+            by_size.setdefault(size, []).append(shard)
+    for size, same in by_size.items():
+        if len(same) < 2:
+            continue
+        seen: dict[bytes, str] = {}
+        for shard in same:
+            key = _ends(shard, size)
+            if key in seen:
+                raise DuplicateInputError(
+                    f"{seen[key]} and {shard} hold the same shard (same size, {size} bytes, "
+                    "and the same first and last bytes): a copy given twice; give it once"
+                )
+            seen[key] = shard
+
+
+def _sizes(shards: list[str]) -> list[int | None]:
+    """Each shard's size in bytes (None where it cannot be told): ``stat`` locally,
+    one batched call per file system elsewhere."""
+    sizes: dict[str, int | None] = {}
+    remote: dict[str, list[str]] = {}
+    for shard in shards:
+        if is_url(shard):
+            remote.setdefault(shard.split("://", 1)[0], []).append(shard)
+        else:
+            sizes[shard] = os.path.getsize(shard)
+    for group in remote.values():
+        import fsspec
+
+        fs, _ = fsspec.core.url_to_fs(group[0])
+        try:
+            got = [int(n) for n in fs.sizes([fs._strip_protocol(p) for p in group])]
+        except (OSError, ValueError, TypeError):
+            got = [None] * len(group)
+        sizes.update(zip(group, got))
+    return [sizes[shard] for shard in shards]
+
+
+def _ends(shard: str, size: int) -> bytes:
+    """The first and last :data:`_DIGEST_BYTES` bytes of ``shard`` (its whole bytes if it
+    is shorter than twice that)."""
+    with open_source(shard) as f:
+        if size <= 2 * _DIGEST_BYTES:
+            return f.read()
+        head = f.read(_DIGEST_BYTES)
+        f.seek(size - _DIGEST_BYTES)
+        return head + f.read(_DIGEST_BYTES)
 
 
 def open_source(source: str | os.PathLike[str], mode: str = "rb") -> IO[bytes]:

@@ -14,7 +14,8 @@ two record arrays in format 2), so the digest covers what must not change in eit
 * ``meta``: the root attributes and each part's attributes (canonical JSON, wall-clock
   times masked, absolute paths cut to their base names), less what names the format
   and the code (``format_version``, ``rasterkit_version``, ``zarr_version``) and what
-  describes the files of one format (a part's ``manifest`` and ``records``);
+  describes the files of one format (a part's ``manifest`` and ``records``, the
+  ``bytes`` and ``files`` of the root's part entries);
 * ``layers``: the root's layer list, apart (the reference preset's map layer has its
   own name since the older digests, see docs/user-guide.md, "Older stores").
 """
@@ -70,6 +71,9 @@ def store_digest(path: str | os.PathLike[str]) -> dict[str, str]:
     layers = doc["attributes"]["raster"].pop("layers")
     for k in _ROOT_FORMAT:
         doc["attributes"].pop(k, None)
+    for entry in doc["attributes"]["parts"]:  # the part's size in files and bytes: format 2's
+        entry.pop("bytes", None)
+        entry.pop("files", None)
     meta.update(json.dumps(doc, sort_keys=True).encode())
     for part in store.parts:
         pdir = root / "parts" / part
