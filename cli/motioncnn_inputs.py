@@ -107,8 +107,9 @@ def convert_options(
     if all(is_store(p) for p in paths):
         if given:
             flags = {d.name: d.long_flag for d in declared_options(TrainConfig)}
+            named = [flags[k] for k in READ_FIELDS if k in given]
             raise click.UsageError(
-                f"{', '.join(flags[k] for k in READ_FIELDS if k in given)} apply to TFRecord "
+                f"{', '.join(named)} {'applies' if len(named) == 1 else 'apply'} to TFRecord "
                 "shard input; a store carries the spec and selection it was converted with"
             )
         return None

@@ -28,6 +28,7 @@ from typing import IO, Any
 import numpy as np
 import torch
 
+from motioncnn_model.filekind import file_kind
 from motioncnn_model.model import MotionCNN
 
 __all__ = [
@@ -160,14 +161,19 @@ def load_checkpoint(
         ckpt = torch.load(os.fspath(path), map_location=map_location, weights_only=True)
     except (FileNotFoundError, IsADirectoryError, PermissionError):
         raise
-    except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError, OSError) as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise ValueError(
-            f"{path}: not a MotionCNN training checkpoint (cannot be read: {first})"
-        ) from None
+    except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError, OSError):
+        raise ValueError(_not_a_checkpoint(path, file_kind(path))) from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path}: not a MotionCNN training checkpoint")
+        raise ValueError(_not_a_checkpoint(path, "a PyTorch file of other content"))
     return ckpt
+
+
+def _not_a_checkpoint(path: str | os.PathLike[str], kind: str) -> str:
+    """The one line for a file that is not a checkpoint: what it is, what was expected."""
+    return (
+        f"{path}: {kind}, not a MotionCNN training checkpoint (the last.pt or best.pt "
+        "that motioncnn train writes)"
+    )
 
 
 def load_model(

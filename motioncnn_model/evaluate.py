@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from motioncnn_model.filekind import file_kind
 from motioncnn_model.metrics import MetricsConfig, MotionMetricsAccumulator, format_table
 
 __all__ = [
@@ -132,7 +133,13 @@ class Predictions:
         if isinstance(source, Predictions):
             return source
         if isinstance(source, (str, os.PathLike)):
-            with np.load(os.fspath(source), allow_pickle=False) as data:
+            path = os.fspath(source)
+            kind = file_kind(path)
+            if kind != "a NumPy .npz archive" and os.path.exists(path):
+                raise ValueError(
+                    f"{path}: {kind}, not predictions (the .npz that motioncnn predict -o writes)"
+                )
+            with np.load(path, allow_pickle=False) as data:
                 source = {k: data[k] for k in data.files}
         if not isinstance(source, Mapping):
             raise TypeError(f"expected a dict of arrays or an .npz path, got {type(source)}")

@@ -152,8 +152,9 @@ def _open(config: TrainConfig, paths: list[str]) -> SampleDataset:
     given = config.shard_options_given()
     if isinstance(ds, MotionDataset) and given:
         raise ValueError(
-            f"{', '.join(given)} apply to TFRecord shard input; the stores given carry "
-            "the spec and selection they were converted with"
+            f"{', '.join(given)} {'applies' if len(given) == 1 else 'apply'} to TFRecord "
+            "shard input; the stores given carry the spec and selection they were "
+            "converted with"
         )
     return ds
 

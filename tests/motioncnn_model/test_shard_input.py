@@ -526,7 +526,7 @@ def test_cli_trains_predicts_and_evaluates_from_shards(
 
 
 def test_store_input_refuses_shard_options(small_store: str, tmp_path: Path, config: Any) -> None:
-    with pytest.raises(ValueError, match="--aug-rotate apply to TFRecord shard input"):
+    with pytest.raises(ValueError, match="--aug-rotate applies to TFRecord shard input"):
         Trainer(config(tmp_path / "r", aug_rotate=5.0))
 
 

@@ -300,10 +300,13 @@ def test_train_cli_end_to_end(small_store, small_val_store, tmp_path: Path) -> N
     other = dict(best, channel_names=["lanes", *best["channel_names"][1:]])
     torch.save(other, tmp_path / "other.pt")
     (tmp_path / "notes.pt").write_text("not a checkpoint")
+    metrics_json = str(tmp_path / "metrics.json")  # as evaluate --json writes
+    Path(metrics_json).write_text('{"minADE": 1.0}')
     predict_args = ["predict", "--store", small_val_store, "-o", str(preds_path)]
     refused = [
         (["--checkpoint", str(tmp_path / "other.pt")], "0: 'map_lanes' here, 'lanes' trained"),
-        (["--checkpoint", str(tmp_path / "notes.pt")], "not a MotionCNN training checkpoint"),
+        (["--checkpoint", str(tmp_path / "notes.pt")], "a text file, not a MotionCNN training"),
+        (["--checkpoint", metrics_json], "a JSON file, not a MotionCNN training checkpoint"),
         (["--checkpoint", str(run / "best.pt"), "--device", "gpu"], "unknown device 'gpu'"),
     ]
     for extra, message in refused:
@@ -311,6 +314,17 @@ def test_train_cli_end_to_end(small_store, small_val_store, tmp_path: Path) -> N
         lines = result.output.strip().splitlines()
         assert result.exit_code == 1 and len(lines) == 1, result.output
         assert message in lines[0] and "Traceback" not in result.output
+    result = runner.invoke(
+        main, [*predict_args, "--checkpoint", str(run / "best.pt"), "--select", "all"]
+    )
+    assert result.exit_code == 2 and "Error: --select applies to TFRecord" in result.output
+    # evaluate given a file that is no predictions: one line, what it is and what is wanted
+    result = runner.invoke(
+        main, ["evaluate", "--store", small_val_store, "--predictions", metrics_json]
+    )
+    lines = result.output.strip().splitlines()
+    assert result.exit_code == 1 and len(lines) == 1, result.output
+    assert "a JSON file, not predictions (the .npz that motioncnn predict -o writes)" in lines[0]
 
     # an existing run is not overwritten; a resumed one may not change its recipe
     result = runner.invoke(main, args)
