@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import signal
 import sys
 from pathlib import Path
 from typing import Any
@@ -140,16 +141,29 @@ def train(ctx: click.Context, resume: bool, ddp: bool, **options: Any) -> None:
     values = config_values(TrainConfig, options)
     asked_to_resume = resume
     resume = resume and (Path(options["out"]) / "last.pt").exists()
+    trainer = None
     try:
         config = _train_config(ctx, values, resume, asked_to_resume)
         session = distributed(config.device) if ddp else contextlib.nullcontext()
         with session:
             trainer = Trainer(config, resume=resume)
             summary = trainer.fit()
+    except KeyboardInterrupt:  # Ctrl-C: one line, exit 130 (as rasterkit convert)
+        if trainer is None:
+            click.echo("interrupted before training started", err=True)
+        elif trainer.is_main:
+            click.echo(
+                f"interrupted at step {trainer.step}; checkpoint of step "
+                f"{trainer.saved_step} saved, resume with --resume",
+                err=True,
+            )
+        raise click.exceptions.Exit(128 + signal.SIGINT) from None
     except _expected_errors() as exc:
         _fail(exc)
     if trainer.is_main:
         click.echo(json.dumps(summary))
+    if summary["status"] == "stopped":  # SIGTERM (or, under DDP, SIGINT): 128 + signal
+        raise click.exceptions.Exit(128 + (summary["signal"] or signal.SIGTERM))
 
 
 # ---------------------------------------------------------------------------- predict

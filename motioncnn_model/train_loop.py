@@ -56,10 +56,12 @@ class TrainingLoop:
         self.last_val: dict[str, float] | None = None
         self._stop = False  # agreed by all ranks (see _sync_stop)
         self._stop_requested = False  # set by the signal handlers, on this rank
+        self._stop_signal: int | None = None  # the signal that asked, on this rank
 
     def run(self) -> dict[str, Any]:
         """Train to ``total_steps`` (or until a stop request); returns the summary:
-        ``status`` (``"finished"`` or ``"stopped"``), ``step``, ``epoch``,
+        ``status`` (``"finished"`` or ``"stopped"``), ``signal`` (the number of the
+        signal that stopped this rank, None if none did), ``step``, ``epoch``,
         ``best_val_loss``, ``last_val`` and ``out``. Closes the loaders at the end."""
         t = self.trainer
         cfg = t.config
@@ -83,11 +85,10 @@ class TrainingLoop:
             status = self._epochs(log)
         except KeyboardInterrupt:
             # (Under DDP SIGINT is a stop request; an interrupt that still gets here may
-            # have left the ranks out of step, so no collective save is attempted.)
-            if not t.distributed:
-                if t.step != t.saved_step:
-                    t.save()
-                log.note(f"interrupted at step {t.step}; checkpoint saved")
+            # have left the ranks out of step, so no collective save is attempted.) The
+            # caller says so: the command prints one line and exits 130.
+            if not t.distributed and t.step != t.saved_step:
+                t.save()
             raise
         finally:
             for signum, handler in old_handlers.items():
@@ -98,6 +99,7 @@ class TrainingLoop:
                 t.val_loader.close()
         return {
             "status": status,
+            "signal": self._stop_signal,
             "step": t.step,
             "epoch": t.epoch,
             "best_val_loss": t.best if math.isfinite(t.best) else None,
@@ -115,8 +117,9 @@ class TrainingLoop:
         signums = [signal.SIGTERM] + ([signal.SIGINT] if self.trainer.distributed else [])
         return {signum: signal.signal(signum, self._request_stop) for signum in signums}
 
-    def _request_stop(self, *_: Any) -> None:
+    def _request_stop(self, signum: int, _frame: Any) -> None:
         self._stop_requested = True
+        self._stop_signal = signum
 
     def _sync_stop(self) -> None:
         """``_stop`` := whether any rank was asked to stop (a collective under DDP)."""
@@ -134,7 +137,7 @@ class TrainingLoop:
                 t.batch_in_epoch = 0
         if self._stop and t.step < t.total_steps:
             t.save()
-            log.note(f"stopped at step {t.step}; checkpoint saved")
+            log.note(f"stopped at step {t.step}; checkpoint saved, resume with --resume")
             return "stopped"
         self.last_val = self._validate_and_save(log)
         return "finished"

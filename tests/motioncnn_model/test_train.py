@@ -511,3 +511,41 @@ def _runner() -> Any:
     from click.testing import CliRunner
 
     return CliRunner()
+
+
+@pytest.mark.slow
+@pytest.mark.real
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
+def test_a_stopped_run_says_so_in_one_line_and_exits_128_plus_the_signal(
+    real_store, tmp_path: Path, signum: int
+) -> None:
+    """Ctrl-C (SIGINT) or SIGTERM to `motioncnn train` on the real record: one line on
+    stderr (no click "Aborted!"), the checkpoint saved, exit 130 or 143."""
+    run = tmp_path / "run"
+    motioncnn = str(Path(sys.executable).parent / "motioncnn")
+    args = [motioncnn, "train", "--train", real_store, "-o", str(run), "--backbone",
+            "test_resnet", "--batch-size", "2", "--steps", "100000", "--log-every", "1",
+            "--checkpoint-every", "0", "--workers", "0", "--device", "cpu",
+            "--no-tensorboard", "--no-progress"]  # fmt: skip
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=subprocess_env())  # fmt: skip
+    metrics = run / "metrics.jsonl"
+    deadline = time.monotonic() + 120
+    while not (metrics.exists() and len(metrics.read_text().splitlines()) >= 2):
+        assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
+        time.sleep(0.1)
+    proc.send_signal(signum)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 128 + signum, err
+    assert "Aborted" not in err and "Traceback" not in err
+    step = torch.load(run / "last.pt", weights_only=True)["step"]
+    said = [line for line in err.strip().splitlines() if not line.startswith("step ")]
+    if signum == signal.SIGINT:  # besides the progress lines (--no-progress: plain)
+        assert said == [
+            f"interrupted at step {step}; checkpoint of step {step} saved, resume with --resume"
+        ]
+    else:  # the summary on stdout, as for a finished run, with the status
+        assert said == [f"stopped at step {step}; checkpoint saved, resume with --resume"]
+        summary = json.loads(out.strip().splitlines()[-1])
+        assert summary["status"] == "stopped" and summary["step"] == step
+        assert summary["signal"] == signal.SIGTERM
