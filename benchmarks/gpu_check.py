@@ -51,8 +51,10 @@ note, when the whole budget runs out):
     a short training beside constant velocity.
 
 It prints one table (check, setting, result, samples/s, peak MiB from
-``torch.cuda.max_memory_allocated``, pass/fail/skip) and, with ``--json``, writes the
-same rows. The exit status is 1 if any check failed. Samples/s are wall-clock rates of
+``torch.cuda.max_memory_allocated``, status) and, with ``--json``, writes the same
+rows. Status: ``pass`` the check ran and met its target where it has one; ``fail``
+it did not; ``info`` a figure whose target does not apply here (a GPU's target on a
+CPU, beating constant velocity in the small mode's few steps); ``skip`` not run. The exit status is 1 if any check failed. Samples/s are wall-clock rates of
 timed steps after warm-up steps.
 """
 
@@ -545,9 +547,13 @@ def e2e_row(run: Run, what: str, train: list[str], compare: bool, **options: Any
     status = "pass"
     if compare and alone:
         ratio = e["rate"] / alone
-        result += f"; {ratio:.0%} of the step alone (target >= {LOADER_RATIO:.0%})"
-        if mode.cuda and ratio < LOADER_RATIO:
-            status, result = "fail", result + ": loader-bound"
+        result += f"; {ratio:.0%} of the step alone (target >= {LOADER_RATIO:.0%}"
+        if not mode.cuda:  # the target is a GPU's: on a CPU the figure is information
+            status, result = "info", result + ", on a GPU)"
+        elif ratio < LOADER_RATIO:
+            status, result = "fail", result + "): loader-bound"
+        else:
+            result += ")"
     elif compare:
         result += "; no step-alone row to compare with"
     else:
@@ -815,10 +821,21 @@ def section_learning(run: Run) -> None:
             "velocity",
             tr["samples_per_s"],
             mem["mib"],
-            "pass" if finite else "fail",
+            _learning_status(finite, report["beats_constant_velocity"], mode.small),
             time.perf_counter() - t0,
         )
     )
+
+
+def _learning_status(finite: bool, beats: bool, small: bool) -> str:
+    """pass: the model beats constant velocity (the target); fail: it does not, or its
+    metrics are not finite; in the small mode (a few CPU steps, where beating it is not
+    expected) a finite result is information."""
+    if not finite:
+        return "fail"
+    if beats:
+        return "pass"
+    return "info" if small else "fail"
 
 
 # ------------------------------------------------------------------------- the run

@@ -58,9 +58,12 @@ def test_gpu_check_small_mode_runs_and_passes_every_section(tmp_path: Path) -> N
         assert row["check"] != "(section)", row  # no section failed or was skipped whole
         if row["status"] == "skip":  # only torch.compile is left out of the small mode
             assert "compile" in row["result"], row
+        elif "on a GPU" in row["result"] or "does not beat" in row["result"]:
+            assert row["status"] == "info", row  # a target that does not apply here
         else:
-            assert row["status"] == "pass", row
-    checks = {(r["section"], r["check"]) for r in rows if r["status"] == "pass"}
+            assert row["status"] == "pass", row  # pass: ran, and met its target if any
+            assert "target >=" not in row["result"] and "does not" not in row["result"], row
+    checks = {(r["section"], r["check"]) for r in rows if r["status"] in ("pass", "info")}
     assert ("e2e", "test_resnet end to end from the store") in checks
     assert ("e2e", "test_resnet end to end from shards") in checks
     assert ("ddp", "torchrun train --ddp") in checks

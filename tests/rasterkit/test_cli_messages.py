@@ -56,7 +56,7 @@ def test_a_file_given_as_a_store_or_a_shard_says_what_it_is_not(tmp_path: Path) 
         result.output
     )
     # its only shard failed: nothing else is committed either
-    assert "Nothing was committed; fix or skip the input" in result.output
+    assert "Nothing was committed; fix the input (or leave the shard out)" in result.output
 
 
 def test_show_takes_a_negative_index_from_the_end(example: Path, tmp_path: Path) -> None:
