@@ -54,8 +54,9 @@ It prints one table (check, setting, result, samples/s, peak MiB from
 ``torch.cuda.max_memory_allocated``, status) and, with ``--json``, writes the same
 rows. Status: ``pass`` the check ran and met its target where it has one; ``fail``
 it did not; ``info`` a figure whose target does not apply here (a GPU's target on a
-CPU, beating constant velocity in the small mode's few steps); ``skip`` not run. The exit status is 1 if any check failed. Samples/s are wall-clock rates of
-timed steps after warm-up steps.
+CPU, beating constant velocity in the small mode's few steps); ``skip`` not run.
+The exit status is 1 if any check failed. Samples/s are wall-clock rates of timed
+steps after warm-up steps.
 """
 
 from __future__ import annotations
