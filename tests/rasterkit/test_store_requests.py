@@ -94,7 +94,7 @@ def test_small_fields_of_every_part_in_one_batched_round(tiny, tmp_path, latency
 def test_a_batch_is_read_with_its_requests_in_flight_together(tiny, tmp_path, latency):
     url, data = _store(tiny, tmp_path / "s.zarr", 8)
     store = rks.open_store(url)
-    store.sample_fields  # as a trainer does first
+    assert len(store.sample_fields["object_id"]) == len(store)  # as a trainer reads first
     latency(0.02)
     indices = list(range(0, len(store), 5))  # one sample of each part
     batch, cost = _counted(lambda: store.get_batch(indices))
