@@ -115,7 +115,7 @@ def _draw_raster(
     """The enlarged colour composite with the ground truth and the modes (the best on top)."""
     geometry = spec["geometry"]
     raster = np.asarray(sample["raster"])
-    comp = viz.composite(raster, channel_names, viz.map_background(spec))
+    comp = viz.composite(raster, channel_names, viz.channel_roles(spec), viz.map_background(spec))
     big = cv2.resize(comp, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
     thickness = max(2, scale)
     if show_ground_truth:

@@ -23,18 +23,20 @@ LABEL_H = 16
 def composite(
     raster: np.ndarray,
     channel_names: Sequence[str],
+    roles: Sequence[str | None],
     map_background: Sequence[int] | None = None,
 ) -> np.ndarray:
     """An RGB (H, W, 3) uint8 picture of one raster (C, H, W).
 
-    Channels are grouped by name prefix: ``map_*`` channels form the base image,
-    ``target_*`` and ``others_*`` masks are blended on top, oldest first. Other
-    channels (custom layers) are shown in the grid only.
+    Channels go by the role their layer declares (``roles``, one per channel, see
+    :func:`channel_roles`): ``map`` channels form the base image, ``target`` and
+    ``others`` masks are blended on top, oldest first. Channels of no role are shown
+    in the grid only.
     """
     _, h, w = raster.shape
     img = np.full((h, w, 3), 255, np.uint8)
     names = list(channel_names)
-    map_idx = [i for i, n in enumerate(names) if n.startswith("map_")]
+    map_idx = [i for i, r in enumerate(roles) if r == "map"]
     if map_idx:
         bg = map_background if map_background is not None else _guess_background(raster, map_idx)
         if [names[i] for i in map_idx] == ["map_r", "map_g", "map_b"]:
@@ -49,8 +51,8 @@ def composite(
                 strength = raster[i][ink].astype(np.float32)[:, None] / 255.0
                 base = np.asarray(colours[k % len(colours)], np.float32)
                 img[ink] = (255 - (255 - base) * (0.45 + 0.55 * strength)).astype(np.uint8)
-    for prefix, colour in (("others_", (30, 90, 220)), ("target_", (220, 30, 30))):
-        idx = [i for i, n in enumerate(names) if n.startswith(prefix)]
+    for role, colour in (("others", (30, 90, 220)), ("target", (220, 30, 30))):
+        idx = [i for i, r in enumerate(roles) if r == role]
         for rank, i in enumerate(idx):
             mask = raster[i] > 0
             alpha = 0.25 + 0.75 * (rank + 1) / len(idx)
@@ -110,7 +112,7 @@ def sample_figure(
     raster = sample["raster"]
     grid = channel_grid(raster, channel_names)
     scale = 2
-    comp = composite(raster, channel_names, map_background(spec))
+    comp = composite(raster, channel_names, channel_roles(spec), map_background(spec))
     big = cv2.resize(comp, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
     draw_trajectory(
         big, sample["future_xy"], sample["future_valid"], spec["geometry"], scale=scale, thickness=2
@@ -127,6 +129,21 @@ def sample_figure(
     out[:, : panel.shape[1]] = panel
     out[: grid.shape[0], panel.shape[1] :] = grid
     return out
+
+
+def channel_roles(spec: Mapping[str, Any]) -> list[str | None]:
+    """The role of each channel of a store's raster spec, as its layer declares it
+    (:attr:`~rasterkit.layers.Layer.channel_roles`); None for the channels of a layer
+    that cannot be built here (a plugin not installed: shown in the grid only)."""
+    roles: list[str | None] = []
+    for entry in spec.get("layers", []):
+        n = len(entry.get("channels", []))
+        try:
+            declared = list(LayerSpec.from_dict(entry).build().channel_roles)
+        except Exception:  # an unknown or broken plugin must not stop a picture
+            declared = []
+        roles.extend(declared if len(declared) == n else [None] * n)
+    return roles
 
 
 def map_background(spec: Mapping[str, Any]) -> list[int] | None:

@@ -2,6 +2,7 @@
 
 from rasterkit.layers.agents import AgentBoxParams, OtherAgentsLayer, TargetHistoryLayer
 from rasterkit.layers.base import (
+    CHANNEL_ROLES,
     ENTRY_POINT_GROUP,
     Layer,
     NoParams,
@@ -13,6 +14,7 @@ from rasterkit.layers.base import (
 from rasterkit.layers.roadmap import ReferenceRoadmapLayer, RoadmapLayer, RoadmapParams
 
 __all__ = [
+    "CHANNEL_ROLES",
     "ENTRY_POINT_GROUP",
     "AgentBoxParams",
     "Layer",

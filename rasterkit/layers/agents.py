@@ -182,6 +182,10 @@ class _AgentBoxLayer(Layer):
     _may_overlap: bool  # whether boxes of one channel can overlap each other
 
     @property
+    def channel_roles(self) -> tuple[str | None, ...]:
+        return (self._prefix,) * self.n_channels  # "target" or "others"
+
+    @property
     def channel_names(self) -> tuple[str, ...]:
         n = self.params.n_steps
         return tuple(f"{self._prefix}_t{(t - n + 1) / 10:+.1f}s" for t in range(n))

@@ -37,13 +37,19 @@ class NoParams:
     """Parameters of a layer that takes none."""
 
 
+#: The roles a channel can play in a picture (:attr:`Layer.channel_roles`).
+CHANNEL_ROLES = ("map", "target", "others")
+
+
 class Layer(ABC):
     """Base class of every layer.
 
     Subclasses set ``name`` (the registry name), may set ``Params`` (a frozen
     dataclass of their parameters), and implement :attr:`channel_names` and
     :meth:`render`. ``background`` is the value each channel holds before
-    :meth:`render` is called.
+    :meth:`render` is called. ``channel_roles`` says what each channel shows, for
+    pictures (``rasterkit show``, ``motioncnn visualize``): one of
+    :data:`CHANNEL_ROLES`, or None (the default: shown in the channel grid only).
     """
 
     name: ClassVar[str]
@@ -72,6 +78,13 @@ class Layer(ABC):
     def background(self) -> tuple[int, ...]:
         """Per-channel value before drawing (0 unless a layer says otherwise)."""
         return (0,) * self.n_channels
+
+    @property
+    def channel_roles(self) -> tuple[str | None, ...]:
+        """Per channel, what it shows in a picture: ``"map"`` (the base image),
+        ``"target"`` or ``"others"`` (masks blended on top, oldest channel first), or
+        None (its own tile in the channel grid only; the default)."""
+        return (None,) * self.n_channels
 
     def prepare(self, scene: Scene) -> Any:
         """Per-scene work done once for all targets of ``scene``; the result goes to render."""

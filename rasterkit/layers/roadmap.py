@@ -192,6 +192,10 @@ class _MapLayer(Layer):
     def background(self) -> tuple[int, ...]:
         return (self._background,) * 3
 
+    @property
+    def channel_roles(self) -> tuple[str | None, ...]:
+        return ("map",) * 3
+
     @abstractmethod
     def prepare(self, scene: Scene) -> PreparedMap:
         """The scene's map as points, offsets and draw lists (see :class:`PreparedMap`)."""
