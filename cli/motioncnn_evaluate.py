@@ -9,7 +9,7 @@ from typing import Any
 
 import click
 
-from motioncnn_model.evaluate import PredictionMismatchError, evaluate, report_table, save_report
+from motioncnn_model.evaluate import PredictionMismatchError, evaluation, report_table, save_report
 from rasterkit_cli.common import CONTEXT
 from rasterkit_cli.motioncnn_inputs import (
     checkpoint_shard_options,
@@ -72,10 +72,11 @@ def evaluate_command(
     )
     preds = load_predictions(store, predictions_path, loaded)
     try:
-        results = evaluate(store, preds, batch_scenarios=batch_scenarios)
+        acc = evaluation(store, preds, batch_scenarios=batch_scenarios)
     except PredictionMismatchError as exc:
         raise click.ClickException(str(exc)) from exc
-    click.echo(report_table(results))
+    results, counts = acc.result(), acc.counts()
+    click.echo(report_table(results, counts))
     if out is not None:
         info = {
             "store": ", ".join(store_path),
@@ -83,6 +84,7 @@ def evaluate_command(
             "num_predictions": len(preds),
             "num_modes": preds.num_modes,
             "num_scenarios": len(set(preds.scenario_id.tolist())),
+            "counts": counts,  # the objects behind each cell (0: the op's 0.0, n/a)
         }
         save_report(results, out, info)
         click.echo(f"report written to {out}", err=True)

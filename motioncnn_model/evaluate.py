@@ -42,6 +42,7 @@ __all__ = [
     "PredictionMismatchError",
     "Predictions",
     "evaluate",
+    "evaluation",
     "evaluation_inputs",
     "iter_evaluation_inputs",
     "load_report",
@@ -436,10 +437,22 @@ def evaluate(
     Raises:
         PredictionMismatchError: when predictions and store samples do not match one to one.
     """
+    return evaluation(store, predictions, config, batch_scenarios=batch_scenarios).result()
+
+
+def evaluation(
+    store: Any,
+    predictions: Predictions | Mapping[str, Any] | str | os.PathLike[str],
+    config: MetricsConfig | None = None,
+    *,
+    batch_scenarios: int = DEFAULT_BATCH_SCENARIOS,
+) -> MotionMetricsAccumulator:
+    """What :func:`evaluate` computes, as the accumulator itself: its ``result()`` are
+    the metrics, its ``counts()`` the objects behind each cell (for the table)."""
     acc = MotionMetricsAccumulator(config)
     for batch in iter_evaluation_inputs(store, predictions, batch_scenarios):
         acc.add(**batch)
-    return acc.result()
+    return acc
 
 
 def _json_number(value: float) -> float | None:
@@ -472,6 +485,7 @@ def load_report(path_json: str | os.PathLike[str]) -> dict[str, float]:
     return {k: float(v) if v is not None else float("nan") for k, v in doc["metrics"].items()}
 
 
-def report_table(results: Mapping[str, float]) -> str:
-    """The terminal table of a result dict (one row per breakdown and average)."""
-    return format_table(results)
+def report_table(results: Mapping[str, float], counts: Mapping[str, int] | None = None) -> str:
+    """The terminal table of a result dict (one row per breakdown and average); with
+    ``counts``, cells with nothing to measure are n/a and the counts follow."""
+    return format_table(results, counts)

@@ -131,6 +131,25 @@ class MotionMetricsAccumulator:
         """The metrics of everything added (see :func:`motion_metrics` for the keys)."""
         return _finalize(self._stats, self.config)
 
+    def counts(self) -> dict[str, int]:
+        """The objects behind each breakdown cell of :meth:`result` (same keys, no
+        averages): for minADE, minFDE, miss rate and overlap rate the objects measured
+        at that step (valid ground truth there), for mAP and soft mAP the objects
+        counted in the trajectory buckets (the recall denominators). A cell of a type
+        with objects whose count is 0 had nothing to measure: the op reports 0.0 there
+        (:func:`format_table` marks it n/a)."""
+        stats = self._stats
+        steps = [sc.measurement_step for sc in self.config.step_configurations]
+        out: dict[str, int] = {}
+        for ti, object_type in enumerate(REPORTED_OBJECT_TYPES):
+            for si, step in enumerate(steps):
+                prefix = f"{object_type.name}_{step}/"
+                for metric, key in _MEAN_METRICS:
+                    out[prefix + metric] = int(stats.counts[key][ti, si])
+                for metric in ("mAP", "softmAP"):  # the objects counted in any bucket
+                    out[prefix + metric] = int(stats.num_trajectories[ti, si].sum())
+        return out
+
 
 def motion_metrics(
     prediction_trajectory: np.ndarray,
@@ -229,10 +248,13 @@ def _finalize(stats: PooledStats, config: MetricsConfig) -> dict[str, float]:
     return out
 
 
-def format_table(results: Mapping[str, float]) -> str:
+def format_table(results: Mapping[str, float], counts: Mapping[str, int] | None = None) -> str:
     """A plain-text table of a result dict: one row per breakdown, one column per metric.
 
     Rows appear in the dict's order; a -1 (type with no predictions) is shown as ``n/a``.
+    With ``counts`` (:meth:`MotionMetricsAccumulator.counts`), a cell that had nothing
+    to measure (count 0; the op's 0.0) is ``n/a`` too, an average that took such a 0.0
+    in is marked ``*``, and a second table gives the count behind each cell.
     """
     rows: dict[str, dict[str, float]] = {}
     metrics: list[str] = []
@@ -241,8 +263,55 @@ def format_table(results: Mapping[str, float]) -> str:
         rows.setdefault(name, {})[metric] = value
         if metric not in metrics:
             metrics.append(metric)
-    name_width = max([len("breakdown"), *(len(n) for n in rows)])
-    widths = [max(len(m), 8) for m in metrics]
+    empty = _empty_cells(results, counts or {})
+    texts: dict[str, dict[str, str]] = {}
+    for name, values in rows.items():
+        texts[name] = {}
+        for metric, value in values.items():
+            key = f"{name}/{metric}"
+            if value == -1.0 or key in empty:
+                texts[name][metric] = "n/a"
+            else:
+                starred = name.startswith("AVG") and _averages_empty(key, results, empty)
+                texts[name][metric] = f"{value:.4f}" + ("*" if starred else "")
+    lines = _grid(texts, metrics)
+    if counts:
+        lines.append("")
+        lines.append(
+            "n/a: nothing to measure (no object of the type with a valid ground truth at "
+            "that step; the op's 0.0). * an average that takes such a 0.0 in, as the "
+            "leaderboard's averages do (docs/metrics.md)"
+        )
+        lines.append("")
+        lines.append("objects behind each cell:")
+        count_texts = {
+            name: {m: str(counts[f"{name}/{m}"]) for m in values if f"{name}/{m}" in counts}
+            for name, values in rows.items()
+            if any(f"{name}/{m}" in counts for m in values)
+        }
+        lines.extend(_grid(count_texts, metrics))
+    return "\n".join(lines)
+
+
+def _empty_cells(results: Mapping[str, float], counts: Mapping[str, int]) -> set[str]:
+    """Breakdown cells of a type with objects whose count is 0 (the op's 0.0)."""
+    return {k for k, n in counts.items() if n == 0 and results.get(k, -1.0) != -1.0}
+
+
+def _averages_empty(key: str, results: Mapping[str, float], empty: set[str]) -> bool:
+    """Whether the average ``key`` (``AVG/m`` or ``AVG_{step}/m``) takes an empty cell in."""
+    name, _, metric = key.rpartition("/")
+    step = name.partition("_")[2]
+    return any(
+        k.endswith(f"/{metric}") and (not step or k.rpartition("/")[0].endswith(f"_{step}"))
+        for k in empty
+    )
+
+
+def _grid(texts: Mapping[str, Mapping[str, str]], metrics: list[str]) -> list[str]:
+    """The lines of a table of cell texts (rows in order, one column per metric)."""
+    name_width = max([len("breakdown"), *(len(n) for n in texts)])
+    widths = [max(len(m), 8, *(len(t.get(m, "")) for t in texts.values())) for m in metrics]
     lines = [
         "  ".join(
             ["breakdown".ljust(name_width)]
@@ -250,16 +319,7 @@ def format_table(results: Mapping[str, float]) -> str:
         )
     ]
     lines.append("-" * len(lines[0]))
-    for name, values in rows.items():
-        cells = []
-        for metric, w in zip(metrics, widths, strict=True):
-            value = values.get(metric)
-            if value is None:
-                text = ""
-            elif value == -1.0:
-                text = "n/a"
-            else:
-                text = f"{value:.4f}"
-            cells.append(text.rjust(w))
-        lines.append("  ".join([name.ljust(name_width), *cells]))
-    return "\n".join(lines)
+    for name, cells in texts.items():
+        row = [cells.get(m, "").rjust(w) for m, w in zip(metrics, widths, strict=True)]
+        lines.append("  ".join([name.ljust(name_width), *row]))
+    return lines

@@ -874,3 +874,44 @@ def test_evaluation_modules_do_not_import_torch():
     )
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip() == "[]", f"torch imported: {result.stdout.strip()}"
+
+
+def test_cells_with_nothing_to_measure_are_marked_with_their_counts():
+    """A cyclist whose 8 s ground truth is invalid: the op reports minFDE 0.0 at step 15
+    (nothing measured) and averages it in; the table shows n/a, marks the averages that
+    take it in, and gives the objects behind each cell. The numbers stay the op's."""
+    from motioncnn_model.metrics import MotionMetricsAccumulator
+
+    car, bike = line_track(), line_track(speed=4.0, y0=5.0)
+    short = np.ones(91, bool)
+    short[60:] = False  # the cyclist's last 3 s are invalid: nothing at 8 s
+    rows = [
+        single(car, [at_pred_steps(car)], [1.0]),
+        Row(
+            [bike],
+            [Group([0], at_pred_steps(bike)[None, None], [1.0])],
+            types=[CYCLIST],
+            valid=[short],
+        ),  # fmt: skip
+    ]
+    acc = MotionMetricsAccumulator()
+    inputs = make_inputs(rows)
+    inputs["object_id"] = np.arange(inputs["object_type"].size).reshape(inputs["object_type"].shape)
+    acc.add(**inputs)
+    results, counts = acc.result(), acc.counts()
+    assert results == run(rows)  # the op's numbers, unchanged
+    assert results["TYPE_CYCLIST_15/minFDE"] == 0.0 and counts["TYPE_CYCLIST_15/minFDE"] == 0
+    assert counts["TYPE_CYCLIST_5/minFDE"] == 1 and counts["TYPE_VEHICLE_15/minFDE"] == 1
+    text = format_table(results, counts)
+    lines = text.splitlines()
+    header = lines[0].split()
+    cyclist = next(line for line in lines if line.startswith("TYPE_CYCLIST_15 ")).split()
+    assert cyclist[header.index("minFDE")] == "n/a"
+    avg15 = next(line for line in lines if line.startswith("AVG_15 ")).split()
+    assert avg15[header.index("minFDE")].endswith("*")  # takes the cyclist's 0.0 in
+    avg5 = next(line for line in lines if line.startswith("AVG_5 ")).split()
+    assert not avg5[header.index("minFDE")].endswith("*")
+    assert "objects behind each cell" in text
+    block = lines[lines.index("objects behind each cell:") :]
+    counted = next(line for line in block if line.startswith("TYPE_CYCLIST_15 ")).split()
+    assert counted[header.index("minFDE")] == "0"
