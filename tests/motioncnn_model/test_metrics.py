@@ -892,7 +892,7 @@ def test_cells_with_nothing_to_measure_are_marked_with_their_counts():
             [Group([0], at_pred_steps(bike)[None, None], [1.0])],
             types=[CYCLIST],
             valid=[short],
-        ),  # fmt: skip
+        ),
     ]
     acc = MotionMetricsAccumulator()
     inputs = make_inputs(rows)
