@@ -1,7 +1,8 @@
 """Pictures go by the roles layers declare for their channels (issue #16, point 3): a
 plugin channel named ``target_speed`` (a constant channel, no declared role) leaves the
-colour composite as it is (the channel grid shows every channel, as before); a plugin that declares a role is
-drawn in that role; a layer that cannot be built here counts as having none."""
+colour composite as it is (the channel grid shows every channel, as before); a plugin
+that declares a role is drawn in that role; a layer that cannot be built here counts
+as having none."""
 
 from __future__ import annotations
 
