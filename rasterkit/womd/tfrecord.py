@@ -23,6 +23,7 @@ from __future__ import annotations
 import contextlib
 import fnmatch
 import glob
+import hashlib
 import os
 import struct
 from collections.abc import Iterable, Iterator
@@ -184,8 +185,9 @@ def resolve_inputs(inputs: Iterable[str | os.PathLike[str]] | str | os.PathLike[
 
 
 def _refuse_copies(shards: list[str]) -> None:
-    """Raise :class:`DuplicateInputError` naming two shards of the same content: the
-    same size, and the same first and last 64 KiB (read only where sizes agree)."""
+    """Raise :class:`DuplicateInputError` naming two shards of the same content. Cheap
+    for distinct shards: sizes first; the first and last 64 KiB only where sizes agree;
+    the whole bytes only where those agree too (a copy, or a copy damaged inside)."""
     by_size: dict[int, list[str]] = {}
     for shard, size in zip(shards, _sizes(shards)):
         if size is not None:
@@ -193,15 +195,20 @@ def _refuse_copies(shards: list[str]) -> None:
     for size, same in by_size.items():
         if len(same) < 2:
             continue
-        seen: dict[bytes, str] = {}
+        seen: dict[bytes, list[str]] = {}
+        digests: dict[str, bytes] = {}
         for shard in same:
-            key = _ends(shard, size)
-            if key in seen:
-                raise DuplicateInputError(
-                    f"{seen[key]} and {shard} hold the same shard (same size, {size} bytes, "
-                    "and the same first and last bytes): a copy given twice; give it once"
-                )
-            seen[key] = shard
+            candidates = seen.setdefault(_ends(shard, size), [])
+            for other in candidates:
+                for s in (other, shard):
+                    if s not in digests:
+                        digests[s] = _digest(s)
+                if digests[other] == digests[shard]:
+                    raise DuplicateInputError(
+                        f"{other} and {shard} hold the same shard ({size} bytes, byte for "
+                        "byte): a copy given twice; give it once"
+                    )
+            candidates.append(shard)
 
 
 def _sizes(shards: list[str]) -> list[int | None]:
@@ -224,6 +231,15 @@ def _sizes(shards: list[str]) -> list[int | None]:
             got = [None] * len(group)
         sizes.update(zip(group, got))
     return [sizes[shard] for shard in shards]
+
+
+def _digest(shard: str) -> bytes:
+    """The sha256 of all of ``shard``'s bytes (read in 1 MiB blocks)."""
+    h = hashlib.sha256()
+    with open_source(shard) as f:
+        while block := f.read(1 << 20):
+            h.update(block)
+    return h.digest()
 
 
 def _ends(shard: str, size: int) -> bytes:

@@ -16,6 +16,7 @@ from rasterkit.errors import CorruptRecordError, RasterkitError
 from rasterkit.womd import tfrecord
 from rasterkit.womd.synthetic import corrupt_shard, write_shard
 from rasterkit.womd.tfrecord import (
+    DuplicateInputError,
     NoInputError,
     count_records,
     iter_inputs,
@@ -285,16 +286,17 @@ def test_resolve_directory(shard_dir: Path) -> None:
     assert resolve_inputs(shard_dir) == expected
 
 
-def test_resolve_glob_dedup_and_sorted(shard_dir: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_resolve_globs_sorted_and_overlaps_refused(
+    shard_dir: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     monkeypatch.chdir(shard_dir)
-    got = resolve_inputs(
-        [
-            "training.tfrecord-0000[12]-of-00003",
-            "*.tfrecord-00000-*",
-            "training.tfrecord-00002-of-00003",
-        ]
-    )
+    got = resolve_inputs(["training.tfrecord-0000[12]-of-00003", "*.tfrecord-00000-*"])
     assert got == [str(shard_dir / f"training.tfrecord-{k:05d}-of-00003") for k in range(3)]
+    # a shard that two inputs name would be converted twice: refused, naming both
+    with pytest.raises(
+        DuplicateInputError, match=r"given twice \(by 'training\.tfrecord-0000\[12\]"
+    ):
+        resolve_inputs(["training.tfrecord-0000[12]-of-00003", "training.tfrecord-00002-of-00003"])
     assert resolve_inputs([str(shard_dir / "*" / "*.tfrecord*")]) == [
         str(shard_dir / "sub" / "validation.tfrecord-00000-of-00001")
     ]
@@ -334,7 +336,7 @@ def test_memory_urls(synthetic_shard: Path) -> None:
     try:
         by_dir = resolve_inputs([root])
         by_glob = resolve_inputs(
-            [f"{root}/*.tfrecord*", f"{root}/training.tfrecord-00001-of-00002"]
+            [f"{root}/*-00000-*", f"{root}/training.tfrecord-00001-of-00002"]
         )
         assert by_dir == by_glob
         assert [u.rsplit("/", 1)[-1] for u in by_dir] == [
