@@ -213,7 +213,8 @@ def _warn_duplicate_scenarios(url: str) -> None:
         warnings.warn(
             DuplicateScenarioWarning(
                 f"{url}: {len(dups)} scenarios appear in more than one scene: {shown}{more} "
-                "(the same input converted twice?); predict and evaluate refuse such a store"
+                "(the same input converted twice?); predict, evaluate and submit refuse "
+                "such a store"
             ),
             stacklevel=3,
         )
