@@ -7,7 +7,7 @@ the conversion's options for shards (:func:`shard_options`: ``--preset``, ``--la
 ``--param``, ``--select``, ``--limit``, ``--womd-version``, ``--input-format``,
 ``--skip-bad-records``, ``--scene-limit``, declared once in
 :class:`~rasterkit.presets.SpecOptions` and
-:class:`~rasterkit.convert.ConvertOptions`) and ``--predictions`` (the ``.npz`` that
+:class:`~rasterkit.reading.ConvertOptions`) and ``--predictions`` (the ``.npz`` that
 ``motioncnn predict`` writes, or any model's predictions with the same keys) are declared
 here once, with the functions that open them; :func:`load_predictions` is also where
 ``evaluate --checkpoint`` predicts first.
@@ -23,9 +23,9 @@ import click
 
 from motioncnn_model.config import TrainConfig
 from motioncnn_model.evaluate import Predictions
-from rasterkit.convert import ConvertOptions
 from rasterkit.options import declared_options
 from rasterkit.presets import SpecOptions
+from rasterkit.reading import ConvertOptions
 from rasterkit_cli.options import config_options, given_on_command_line
 
 __all__ = [
@@ -72,7 +72,7 @@ READ_FIELDS = (
 #: ``--param``, ``--select``, ``--limit``, ``--womd-version``, ``--input-format``,
 #: ``--skip-bad-records``, ``--scene-limit``), as :class:`~motioncnn_model.config.TrainConfig`
 #: offers them (declared once, in :class:`~rasterkit.presets.SpecOptions` and
-#: :class:`~rasterkit.convert.ConvertOptions`).
+#: :class:`~rasterkit.reading.ConvertOptions`).
 shard_options: Callable[[F], F] = config_options(TrainConfig, only=READ_FIELDS)
 
 #: :data:`shard_options` for commands that read shards for a checkpoint's model: the

@@ -3,7 +3,7 @@ from an option dataclass.
 
 :func:`config_options` turns every field of a dataclass declared with
 :func:`rasterkit.options.option` (:class:`~motioncnn_model.config.TrainConfig`,
-:class:`~rasterkit.convert.ConvertOptions`) into a click option: the flag is the field
+:class:`~rasterkit.reading.ConvertOptions`) into a click option: the flag is the field
 name with ``-`` for ``_`` (or the declared ``flag``), the type, default and bounds come
 from the field, the help from its declaration. A ``bool`` defaulting to ``False`` is a
 plain flag; one defaulting to ``True`` or ``None`` is a ``--x/--no-x`` pair; a list is

@@ -16,7 +16,7 @@ Adding an option is one new field here (and the code that uses it). The options 
 TFRecord shard input (``--preset``, ``--layers``, ``--param``, ``--select``, ``--limit``,
 ``--womd-version``, ``--input-format``, ``--skip-bad-records``, ``--scene-limit``) are
 the conversion's, offered here with :func:`~rasterkit.options.option_like` (declared once, in
-:class:`~rasterkit.presets.SpecOptions` and :class:`~rasterkit.convert.ConvertOptions`);
+:class:`~rasterkit.presets.SpecOptions` and :class:`~rasterkit.reading.ConvertOptions`);
 :meth:`TrainConfig.convert_options` turns them into the conversion's options.
 """
 
@@ -28,9 +28,9 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from rasterkit.convert import ConvertOptions
 from rasterkit.options import declared_options, option, option_like
 from rasterkit.presets import SpecOptions
+from rasterkit.reading import ConvertOptions
 
 __all__ = [
     "DEFAULT_STEPS",

@@ -18,7 +18,7 @@ from typing import Any
 
 from motioncnn_model.dataset import MotionDataset, SampleDataset
 from motioncnn_model.shard_dataset import ShardDataset
-from rasterkit.convert import ConvertOptions
+from rasterkit.reading import ConvertOptions
 from rasterkit.shard_index import ShardIndex
 from rasterkit.shard_samples import ShardSamples, is_store
 from rasterkit.store import Store

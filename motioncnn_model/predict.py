@@ -39,7 +39,7 @@ from motioncnn_model.evaluate import refuse_duplicate_samples
 from motioncnn_model.inputs import InputLike, open_dataset
 from motioncnn_model.loader import BatchLoader, resolve_device
 from motioncnn_model.sampler import EpochBatchSampler
-from rasterkit.convert import ConvertOptions
+from rasterkit.reading import ConvertOptions
 
 __all__ = ["PREDICTION_KEYS", "local_to_world", "predict", "save_predictions"]
 

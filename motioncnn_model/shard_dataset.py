@@ -26,8 +26,8 @@ import numpy as np
 
 from motioncnn_model.augment import FrameAugment
 from motioncnn_model.dataset import SampleDataset
-from rasterkit.convert import ConvertOptions
 from rasterkit.layers.draw import warm_up
+from rasterkit.reading import ConvertOptions
 from rasterkit.shard_index import ShardIndex
 from rasterkit.shard_samples import ShardSamples, open_shards
 

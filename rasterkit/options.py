@@ -1,6 +1,6 @@
 """Options declared once: a dataclass field that carries its help, flag and rules.
 
-The option classes of the project (:class:`rasterkit.convert.ConvertOptions`,
+The option classes of the project (:class:`rasterkit.reading.ConvertOptions`,
 :class:`motioncnn_model.config.TrainConfig`) declare every option as a dataclass field
 made by :func:`option`: the field gives the name, type and default; its :class:`Option`
 metadata the rest. From that one declaration the command line makes its options

@@ -9,7 +9,7 @@ training loader) needs two things the shard does not say:
 * **which samples each record holds**: which agents are targets depends on the
   selection and is only known once the record is parsed. One parsing pass per shard
   and set of options runs exactly the conversion's code up to the rasters
-  (``rasterkit.convert``'s record parsing with its bad-record policy,
+  (:func:`rasterkit.reading.read_scene`: the conversion's parsing and bad-record policy,
   :func:`~rasterkit.samples.select_agents`, the rasterizer's agent frames and
   :func:`~rasterkit.samples.sample_arrays`) and keeps every sample's small fields (its
   record, agent slot, targets and metadata: what a store part holds besides the
@@ -43,11 +43,11 @@ from typing import Any
 import fsspec
 import numpy as np
 
-from rasterkit.convert import ConvertOptions, _parse_or_skip
 from rasterkit.errors import RasterkitError
 from rasterkit.executors import local_executor
 from rasterkit.presets import RasterSpec
 from rasterkit.rasterize import Rasterizer
+from rasterkit.reading import ConvertOptions, read_scene
 from rasterkit.samples import sample_arrays, select_agents
 from rasterkit.store.format import SCHEMA, SMALL_SAMPLE_FIELDS
 from rasterkit.womd.formats import ShardFormat
@@ -206,7 +206,7 @@ def _parse_pass(source: str, options: ConvertOptions) -> dict[str, Any]:
         if options.limit is not None and index >= options.limit:
             break
         records += 1
-        scene = _parse_or_skip(raw, source, index, options, skipped, warnings, shard)
+        scene = read_scene(raw, source, index, options, skipped, warnings, shard)
         if scene is None:
             continue
         chosen = select_agents(scene, options.selection)

@@ -27,11 +27,11 @@ from typing import IO, Any
 
 import numpy as np
 
-from rasterkit.convert import ConvertOptions, _parse_or_skip
 from rasterkit.errors import RasterkitError, RecordError
 from rasterkit.frame import AgentFrame
 from rasterkit.presets import SpecOptions
 from rasterkit.rasterize import Rasterizer
+from rasterkit.reading import ConvertOptions, read_scene
 from rasterkit.samples import sample_arrays, scene_arrays
 from rasterkit.scene import Scene
 from rasterkit.shard_index import ShardIndex, fingerprint, index_shards
@@ -237,7 +237,7 @@ class ShardSamples:
             given = ix.format or self.options.input_format
             shard = ShardFormat(given, version=self.options.version, source=ix.source)
             self._formats[k] = shard
-        scene = _parse_or_skip(raw, ix.source, record, self.options, Counter(), [], shard)
+        scene = read_scene(raw, ix.source, record, self.options, Counter(), [], shard)
         if scene is None:
             raise RecordError("no longer parses, yet it did when indexed", ix.source, record)
         self._scenes[key] = scene

@@ -76,8 +76,28 @@ RULES = [
         ("torch", "timm"),
         "evaluation runs without torch",
     ),
+    (
+        lambda: dict.fromkeys(
+            ["rasterkit.reading", "rasterkit.shard_index", "rasterkit.shard_samples"]
+        ),
+        ("rasterkit.convert", "rasterkit.dask_executor", "rasterkit.store.lock"),
+        "the shard readers stand beside the conversion: they read records as it does "
+        "(rasterkit.reading), never through its orchestration",
+    ),
+    (
+        lambda: modules("motioncnn_model"),
+        ("rasterkit.convert", "rasterkit.dask_executor", "rasterkit.store.lock"),
+        "the model reads stores and shards, it never runs a conversion",
+    ),
 ]
-RULE_IDS = ["rasterkit-core", "library-not-cli", "layers-not-store", "evaluation-without-torch"]
+RULE_IDS = [
+    "rasterkit-core",
+    "library-not-cli",
+    "layers-not-store",
+    "evaluation-without-torch",
+    "shard-readers-beside-conversion",
+    "model-without-conversion",
+]
 
 
 @pytest.mark.parametrize(("who", "forbidden", "why"), RULES, ids=RULE_IDS)
