@@ -24,6 +24,8 @@ Modules, one concern each:
 * :mod:`~rasterkit.store.format`: the format itself: the schema (:data:`SCHEMA`),
   the arrays of a part and the record layouts, raster codecs, part names, format
   constants, field validation and the rule that says which parts are committed.
+* :mod:`~rasterkit.store.codecs`: the compressors behind one registry (zarr codec,
+  encoder, decoder, decoded size of a chunk, by name).
 * :mod:`~rasterkit.store.location`: where a store lives (a local directory or an
   fsspec URL) and the file operations on it.
 * :mod:`~rasterkit.store.writer`: :func:`create_store` (the coordinator) makes the

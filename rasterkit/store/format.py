@@ -16,14 +16,12 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
-import numcodecs
-import numcodecs.blosc
 import numcodecs.zstd
 import numpy as np
 import zarr
-from zarr.codecs import BloscCodec, ZstdCodec
 
 from rasterkit.errors import StoreError
+from rasterkit.store.codecs import CODECS, Codec
 from rasterkit.store.location import Location
 
 __all__ = [
@@ -305,48 +303,29 @@ def resolve_codec(codec: str | Mapping[str, Any]) -> dict[str, Any]:
         out["preset"] = codec
         return out
     out = dict(codec)
-    if out.get("name") not in ("zstd", "blosc", "none"):
-        raise StoreError(f"raster codec must be zstd, blosc or none, got {out.get('name')!r}")
+    if out.get("name") not in CODECS:
+        raise StoreError(
+            f"raster codec must be one of {', '.join(CODECS)}, got {out.get('name')!r}"
+        )
     return out
 
 
 def zarr_compressors(codec: Mapping[str, Any]) -> list[Any] | None:
     """The zarr compressors of a codec config (None for ``none``)."""
-    name = codec["name"]
-    if name == "none":
-        return None
-    if name == "zstd":
-        return [ZstdCodec(level=int(codec.get("level", 1)), checksum=False)]
-    return [
-        BloscCodec(
-            cname=codec.get("cname", "zstd"),
-            clevel=int(codec.get("clevel", 5)),
-            shuffle=codec.get("shuffle", "bitshuffle"),
-            typesize=1,
-            blocksize=int(codec.get("blocksize", 0)),
-        )
-    ]
+    return _codec(codec).zarr(codec)
 
 
 def chunk_encoder(codec: Mapping[str, Any]) -> Callable[[np.ndarray], bytes]:
     """bytes of one inner chunk, as zarr's sharding codec encodes it with ``codec``."""
-    name = codec["name"]
-    if name == "none":
-        return lambda a: a.tobytes()
-    if name == "zstd":
-        zstd = numcodecs.zstd.Zstd(level=int(codec.get("level", 1)), checksum=False)
-        return lambda a: bytes(zstd.encode(a))
-    if name == "blosc":
-        blosc = numcodecs.blosc.Blosc(
-            cname=codec.get("cname", "zstd"),
-            clevel=int(codec.get("clevel", 5)),
-            shuffle={"noshuffle": 0, "shuffle": 1, "bitshuffle": 2}[
-                codec.get("shuffle", "bitshuffle")
-            ],
-            blocksize=int(codec.get("blocksize", 0)),
-        )
-        return lambda a: bytes(blosc.encode(a))
-    raise StoreError(f"unknown raster codec {name!r}")
+    return _codec(codec).encoder(codec)
+
+
+def _codec(codec: Mapping[str, Any]) -> Codec:
+    """The registered :class:`~rasterkit.store.codecs.Codec` of a codec config."""
+    name = codec.get("name")
+    if name not in CODECS:
+        raise StoreError(f"unknown raster codec {name!r} (known: {', '.join(CODECS)})")
+    return CODECS[name]
 
 
 # -------------------------------------------------------------------- records
@@ -355,7 +334,7 @@ def chunk_encoder(codec: Mapping[str, Any]) -> Callable[[np.ndarray], bytes]:
 RECORD_DESCRIPTION = (
     "one packed little-endian record per item, fields in the order of the 'fields' "
     "attribute ([name, numpy dtype, shape]; text is NUL-padded UTF-8); numpy: "
-    "a[:].view(numpy.dtype([(n, d, tuple(s)) for n, d, s in fields]))"
+    "numpy.frombuffer(a[:].tobytes(), numpy.dtype([(n, d, tuple(s)) for n, d, s in fields]))"
 )
 
 

@@ -16,12 +16,10 @@ from collections.abc import Callable, Mapping
 from typing import Any
 
 import google_crc32c
-import numcodecs
-import numcodecs.blosc
-import numcodecs.zstd
 import numpy as np
 
 from rasterkit.errors import StoreError
+from rasterkit.store.codecs import CODECS
 
 __all__ = ["ShardedRaster", "Unsupported", "make_decoder"]
 
@@ -45,39 +43,12 @@ def make_decoder(
     if rest and rest[-1].get("name") == "crc32c":
         crc = True
         rest = rest[:-1]
-    if not rest:
-
-        def copy_into(src: bytes, out: np.ndarray) -> None:
-            out.reshape(-1)[:] = np.frombuffer(src, dtype=np.uint8)
-
-        return copy_into, len, crc
     if len(rest) > 1:
         raise Unsupported("more than one bytes-to-bytes codec")
-    name = rest[0].get("name")
-    if name == "zstd":
-        return numcodecs.zstd.decompress, zstd_content_size, crc
-    if name == "blosc":
-        # the blosc header: version, versionlz, flags, typesize, then nbytes (uint32 LE)
-        return numcodecs.blosc.decompress, lambda src: int.from_bytes(src[4:8], "little"), crc
-    if name == "gzip":
-        gz = numcodecs.GZip()
-        return (lambda src, out: gz.decode(src, out=out)), lambda src: None, crc
-    raise Unsupported(f"codec {name!r}")
-
-
-def zstd_content_size(frame: bytes) -> int | None:
-    """The decompressed size a zstd frame header states (RFC 8878, 3.1.1.1), or None
-    where the frame does not say (or is not a zstd frame: decoding then fails)."""
-    if len(frame) < 6 or frame[:4] != b"\x28\xb5\x2f\xfd":
-        return None
-    descriptor = frame[4]
-    fcs_flag, single_segment, dict_flag = descriptor >> 6, (descriptor >> 5) & 1, descriptor & 3
-    size = (1 if single_segment else 0, 2, 4, 8)[fcs_flag]
-    if not size:
-        return None
-    start = 5 + (0 if single_segment else 1) + (0, 1, 2, 4)[dict_flag]
-    value = int.from_bytes(frame[start : start + size], "little")
-    return value + 256 if size == 2 else value
+    name = rest[0].get("name") if rest else "none"
+    if name not in CODECS:
+        raise Unsupported(f"codec {name!r}")
+    return CODECS[name].decode, CODECS[name].decoded_size, crc
 
 
 class ShardedRaster:
