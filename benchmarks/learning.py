@@ -23,7 +23,7 @@ over the steps the budget buys (measured after a few steps). Then
 evaluation: each target's current velocity (the store's ``velocity``, world frame)
 turned into the agent frame and extrapolated over the 80 future steps, the same
 trajectory as all 6 modes with equal confidences, mapped to the world frame as
-:func:`~motioncnn_model.predict.local_to_world` maps the model's.
+:func:`~rasterkit.frame.local_to_world` maps the model's.
 
 Usage (a CPU run takes the whole budget, about 15 minutes by default)::
 
@@ -281,7 +281,7 @@ def constant_velocity(store: Any, n_modes: int = 6) -> dict[str, np.ndarray]:
     """Constant-velocity predictions of every sample of ``store``, in the format of
     :func:`motioncnn_model.predict.predict`: the current velocity turned into the agent
     frame, extrapolated over 80 steps of 0.1 s, as ``n_modes`` equal modes."""
-    from motioncnn_model.predict import local_to_world
+    from rasterkit.frame import local_to_world
 
     f = store.sample_fields
     yaw = f["yaw"].astype(np.float64)

@@ -3,8 +3,9 @@
 :func:`atomic_save` writes to a temporary file in the destination's directory, flushes
 and fsyncs it, then ``os.replace``-s it over the destination and fsyncs the directory:
 at every instant the destination is either the complete old file or the complete new
-one. :func:`atomic_link` makes ``best.pt`` share ``last.pt``'s file (a hard link,
-falling back to a copy), so keeping the best checkpoint costs no second write.
+one (:func:`motioncnn_model.files.atomic_write`). :func:`~motioncnn_model.files.atomic_link`
+makes ``best.pt`` share ``last.pt``'s file (a hard link, falling back to a copy), so
+keeping the best checkpoint costs no second write.
 
 A training checkpoint (see :mod:`motioncnn_model.train`) is a dict with ``model``
 (state dict of the unwrapped model), ``model_config`` (:attr:`MotionCNN.config`),
@@ -16,26 +17,21 @@ A training checkpoint (see :mod:`motioncnn_model.train`) is a dict with ``model`
 
 from __future__ import annotations
 
-import contextlib
 import os
 import pickle
 import random
-import shutil
-import tempfile
-from collections.abc import Callable, Mapping
-from typing import IO, Any
+from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 import torch
 
-from motioncnn_model.filekind import file_kind
+from motioncnn_model.files import atomic_write, file_kind
 from motioncnn_model.model import MotionCNN
 
 __all__ = [
     "CHECKPOINT_FORMAT",
-    "atomic_link",
     "atomic_save",
-    "atomic_write_bytes",
     "load_checkpoint",
     "load_model",
     "rng_state",
@@ -45,66 +41,9 @@ __all__ = [
 CHECKPOINT_FORMAT = "motioncnn.checkpoint/1"
 
 
-def _fsync_dir(directory: str) -> None:
-    with contextlib.suppress(OSError):
-        fd = os.open(directory, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-
-
-def _tmp_in(path: str) -> tuple[int, str]:
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    return tempfile.mkstemp(prefix=f".{os.path.basename(path)}.", suffix=".tmp", dir=directory)
-
-
-def _atomic_write(path: str | os.PathLike[str], write: Callable[[IO[bytes]], Any]) -> None:
-    """Run ``write(file)`` on a temporary file beside ``path``, fsync it, and rename it
-    into place (the directory is fsynced too): readers see the old or the new file."""
-    path = os.fspath(path)
-    fd, tmp = _tmp_in(path)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
-    _fsync_dir(os.path.dirname(os.path.abspath(path)))
-
-
 def atomic_save(obj: Any, path: str | os.PathLike[str]) -> None:
     """``torch.save(obj)`` to ``path`` atomically and durably (see the module doc)."""
-    _atomic_write(path, lambda f: torch.save(obj, f))
-
-
-def atomic_write_bytes(data: bytes, path: str | os.PathLike[str]) -> None:
-    """Write ``data`` to ``path`` atomically and durably."""
-    _atomic_write(path, lambda f: f.write(data))
-
-
-def atomic_link(src: str | os.PathLike[str], dst: str | os.PathLike[str]) -> None:
-    """Make ``dst`` a complete copy of ``src`` atomically: a hard link to the same file
-    (``src`` later replaced by :func:`atomic_save` leaves ``dst`` untouched), or a copy
-    where links are not supported."""
-    src, dst = os.fspath(src), os.fspath(dst)
-    directory = os.path.dirname(os.path.abspath(dst))
-    tmp = os.path.join(directory, f".{os.path.basename(dst)}.{os.getpid()}.link.tmp")
-    with contextlib.suppress(FileNotFoundError):
-        os.unlink(tmp)
-    try:
-        os.link(src, tmp)
-    except OSError:
-        shutil.copyfile(src, tmp)
-        with open(tmp, "rb+") as f:
-            os.fsync(f.fileno())
-    os.replace(tmp, dst)
-    _fsync_dir(directory)
+    atomic_write(path, lambda f: torch.save(obj, f))
 
 
 def rng_state() -> dict[str, Any]:

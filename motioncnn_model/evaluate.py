@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from motioncnn_model.filekind import file_kind
+from motioncnn_model.files import file_kind
 from motioncnn_model.metrics import MetricsConfig, MotionMetricsAccumulator, format_table
 
 __all__ = [

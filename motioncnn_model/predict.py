@@ -36,12 +36,14 @@ import torch
 
 from motioncnn_model.augment import FrameAugment
 from motioncnn_model.evaluate import refuse_duplicate_samples
+from motioncnn_model.files import atomic_write
 from motioncnn_model.inputs import InputLike, open_dataset
 from motioncnn_model.loader import BatchLoader, resolve_device
 from motioncnn_model.sampler import EpochBatchSampler
+from rasterkit.frame import local_to_world
 from rasterkit.reading import ConvertOptions
 
-__all__ = ["PREDICTION_KEYS", "local_to_world", "predict", "save_predictions"]
+__all__ = ["PREDICTION_KEYS", "predict", "save_predictions"]
 
 PREDICTION_KEYS = (
     "confidences",
@@ -54,20 +56,6 @@ PREDICTION_KEYS = (
     "yaw",
     "index",
 )
-
-
-def local_to_world(local: np.ndarray, current_xy: np.ndarray, yaw: np.ndarray) -> np.ndarray:
-    """Agent-frame points (N, ..., 2) to world coordinates: ``R(yaw) local + c`` with
-    ``c = current_xy`` (N, 2) and ``yaw`` (N,); float64 result."""
-    local = np.asarray(local, dtype=np.float64)
-    yaw = np.asarray(yaw, dtype=np.float64)
-    c = np.asarray(current_xy, dtype=np.float64)
-    shape = (-1,) + (1,) * (local.ndim - 2)
-    cos, sin = np.cos(yaw).reshape(shape), np.sin(yaw).reshape(shape)
-    x, y = local[..., 0], local[..., 1]
-    wx = cos * x - sin * y + c[:, 0].reshape(shape)
-    wy = sin * x + cos * y + c[:, 1].reshape(shape)
-    return np.stack([wx, wy], axis=-1)
 
 
 def check_inputs_match(model: torch.nn.Module, channel_names: Sequence[str]) -> None:
@@ -177,17 +165,8 @@ def predict(
 
 
 def save_predictions(preds: dict[str, Any], path: str | os.PathLike[str]) -> None:
-    """Write ``preds`` to ``path`` (``.npz``) atomically."""
+    """Write ``preds`` to ``path`` (``.npz``) atomically and durably."""
     path = os.fspath(path)
     if not path.endswith(".npz"):
         raise ValueError("predictions are written as .npz (the path must end in .npz)")
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    tmp = os.path.join(directory, f".{os.path.basename(path)}.{os.getpid()}.tmp.npz")
-    try:
-        np.savez(tmp, **{k: np.asarray(v) for k, v in preds.items()})
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_write(path, lambda f: np.savez(f, **{k: np.asarray(v) for k, v in preds.items()}))

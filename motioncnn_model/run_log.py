@@ -16,7 +16,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from motioncnn_model.checkpoint import atomic_write_bytes
+from motioncnn_model.files import atomic_write_bytes
 
 __all__ = ["MetricsLog", "Progress", "RunLog", "open_tensorboard", "versions", "write_json"]
 

@@ -48,10 +48,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+from google.protobuf import descriptor_pb2, descriptor_pool
 from google.protobuf.message import Message
 
 from motioncnn_model.evaluate import Predictions, subsample_2hz
+from rasterkit.womd.example_pb import message_class
 
 __all__ = [
     "MAX_TRAJECTORIES",
@@ -203,11 +204,7 @@ def _message_classes() -> dict[str, type[Message]]:
     pool.Add(file_descriptor_proto())
     out = {}
     for name, _ in _MESSAGES:
-        desc = pool.FindMessageTypeByName(f"{PACKAGE}.{name}")
-        if hasattr(message_factory, "GetMessageClass"):
-            out[name] = message_factory.GetMessageClass(desc)
-        else:  # protobuf < 4.22
-            out[name] = message_factory.MessageFactory(pool).GetPrototype(desc)
+        out[name] = message_class(pool.FindMessageTypeByName(f"{PACKAGE}.{name}"))
     return out
 
 

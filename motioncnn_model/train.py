@@ -72,7 +72,6 @@ import torch
 
 from motioncnn_model.checkpoint import (
     CHECKPOINT_FORMAT,
-    atomic_link,
     atomic_save,
     load_checkpoint,
     rng_state,
@@ -81,6 +80,7 @@ from motioncnn_model.checkpoint import (
 from motioncnn_model.config import DEFAULT_STEPS, TrainConfig, check_resume
 from motioncnn_model.dataset import MotionDataset, SampleDataset
 from motioncnn_model.distributed import RankGroup
+from motioncnn_model.files import atomic_link
 from motioncnn_model.inputs import open_dataset
 from motioncnn_model.loader import BatchLoader, resolve_device
 from motioncnn_model.loss import mixture_nll

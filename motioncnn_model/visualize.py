@@ -24,6 +24,7 @@ import numpy as np
 from motioncnn_model.evaluate import Predictions, subsample_2hz
 from motioncnn_model.metrics import ObjectType
 from rasterkit import viz
+from rasterkit.frame import world_to_local
 
 __all__ = [
     "GT_COLOUR",
@@ -35,7 +36,6 @@ __all__ = [
     "prediction_grid",
     "render_predictions",
     "sample_prediction_figure",
-    "world_to_agent",
 ]
 
 #: RGB colour of mode k is ``MODE_COLOURS[k % 6]``; none of them occurs in a composite.
@@ -61,14 +61,6 @@ RASTER_ORIGIN: tuple[int, int] = (_MARGIN, _TITLE_H)
 def mode_colour(k: int) -> tuple[int, int, int]:
     """The RGB colour of mode ``k``."""
     return MODE_COLOURS[k % len(MODE_COLOURS)]
-
-
-def world_to_agent(world_xy: np.ndarray, current_xy: np.ndarray, yaw: float) -> np.ndarray:
-    """World positions ``[..., 2]`` in a sample's agent frame (the inverse of
-    ``world = R(yaw) local + current_xy``)."""
-    c, s = math.cos(float(yaw)), math.sin(float(yaw))
-    d = np.asarray(world_xy, dtype=np.float64) - np.asarray(current_xy, dtype=np.float64)
-    return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], axis=-1)
 
 
 def agent_to_pixel(
@@ -249,7 +241,11 @@ def sample_prediction_figure(
     preds = Predictions.load(predictions)
     sample = store[index]
     row = _matched_row(preds, sample, index)
-    local = world_to_agent(preds.trajectories_world[row], sample["current_xy"], sample["yaw"])
+    local = world_to_local(
+        np.asarray(preds.trajectories_world[row])[None],
+        np.asarray(sample["current_xy"])[None],
+        np.asarray([sample["yaw"]]),
+    )[0]
     return prediction_figure(
         sample,
         store.channel_names,

@@ -25,6 +25,38 @@ from rasterkit.scene import CURRENT, Scene
 ROTATION_SOURCES = ("heading", "velocity")
 
 
+def local_to_world(local: np.ndarray, center: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """Agent-frame points of N frames to world metres: ``R(yaw) local + center``.
+
+    ``local`` is (N, ..., 2), ``center`` (N, 2) and ``yaw`` (N,) (one frame: add a
+    leading axis of 1); float64 result of ``local``'s shape. The batch form of
+    :meth:`AgentFrame.to_world`, for stored samples (``current_xy``, ``yaw``)."""
+    local = np.asarray(local, dtype=np.float64)
+    cos, sin, c = _frames(center, yaw, local.ndim)
+    x, y = local[..., 0], local[..., 1]
+    return np.stack([cos * x - sin * y + c[0], sin * x + cos * y + c[1]], axis=-1)
+
+
+def world_to_local(world: np.ndarray, center: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """World points of N frames in their agent frames, the inverse of
+    :func:`local_to_world` (same shapes)."""
+    world = np.asarray(world, dtype=np.float64)
+    cos, sin, c = _frames(center, yaw, world.ndim)
+    dx, dy = world[..., 0] - c[0], world[..., 1] - c[1]
+    return np.stack([cos * dx + sin * dy, -sin * dx + cos * dy], axis=-1)
+
+
+def _frames(
+    center: np.ndarray, yaw: np.ndarray, ndim: int
+) -> tuple[np.ndarray, np.ndarray, tuple[np.ndarray, np.ndarray]]:
+    """cos, sin and the centre's x, y of N frames, shaped to broadcast over points of
+    ``ndim`` dimensions (N leading, 2 trailing)."""
+    shape = (-1,) + (1,) * (ndim - 2)
+    yaw = np.asarray(yaw, dtype=np.float64).reshape(shape)
+    c = np.asarray(center, dtype=np.float64).reshape(-1, 2)
+    return np.cos(yaw), np.sin(yaw), (c[:, 0].reshape(shape), c[:, 1].reshape(shape))
+
+
 @dataclass(frozen=True)
 class Geometry:
     """Raster geometry shared by every layer of a spec.

@@ -18,6 +18,8 @@ from collections.abc import Callable, Sequence
 import cv2
 import numpy as np
 
+from rasterkit.jit import jit
+
 
 def cull_boxes(boxes: np.ndarray, bounds: tuple[int, int, int, int]) -> np.ndarray:
     """Mask of quads (n, 4, 2) whose axis-aligned bounds meet ``bounds`` (x0, y0, x1, y1)."""
@@ -88,16 +90,9 @@ def warm_up() -> None:
 
 @functools.cache
 def _compiled(name: str) -> Callable[..., None]:
-    import numba  # imported on first use: its import is slow
-
     loop, signature = _KERNELS[name]
     # An explicit signature compiles (or loads from the cache) here, not at the first call.
-    try:
-        return numba.njit(signature, cache=True, nogil=True)(loop)
-    except RuntimeError as exc:  # no writable cache directory (read-only install, no HOME)
-        if "cannot cache" not in str(exc):
-            raise
-        return numba.njit(signature, nogil=True)(loop)  # compiled for this process only
+    return jit(loop, signature=signature)
 
 
 def _fill_parallelograms_loop(

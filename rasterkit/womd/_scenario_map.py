@@ -14,10 +14,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from rasterkit.womd._scenario_wire import _jit, _leaf
+from rasterkit.jit import jit, leaf
 
 
-@_leaf
+@leaf
 def _add_sample(xy, owner, last, num, x, y, z, feature):  # type: ignore[no-untyped-def]
     """Store sample ``num`` (x/y as float32, as the tf.Example holds them; the double
     point in ``last``, which the next one is compared with)."""
@@ -30,7 +30,7 @@ def _add_sample(xy, owner, last, num, x, y, z, feature):  # type: ignore[no-unty
     return num + 1
 
 
-@_leaf
+@leaf
 def _interpolate(points, b, c, alpha, cubic):  # type: ignore[no-untyped-def]
     """Coordinate ``c`` at ``alpha`` past point ``b``: InterpolatePoint (linear), or
     InterpolateCubicSpline (Catmull-Rom over points b-1..b+2), in Waymo's order of
@@ -45,7 +45,7 @@ def _interpolate(points, b, c, alpha, cubic):  # type: ignore[no-untyped-def]
     return p1 + alpha * (cc + alpha * (cb + alpha * ca))
 
 
-@_jit
+@jit
 def sample_roadgraph(points, first, count, polygon, source, spacing, polygon_spacing, budget):  # type: ignore[no-untyped-def]
     """The roadgraph samples of map features in conversion order (feature k: points
     ``first[k]`` to ``first[k] + count[k]``, a polygon where ``polygon[k]``), as
@@ -129,7 +129,7 @@ def sample_roadgraph(points, first, count, polygon, source, spacing, polygon_spa
     return xy[:num].copy(), counts, bad
 
 
-@_jit
+@jit
 def fill_traffic_lights(dms, lints, stop, state, lane, valid, xy):  # type: ignore[no-untyped-def]
     """Step t, slot k: lane state k of ``dynamic_map_states[t]`` (AddTrafficLightState
     Features), for the steps and slots of ``state`` (pre-filled with -1/False).
@@ -156,7 +156,7 @@ _TYPE_BASE = np.array([-1, -1, -1, 0, 5, 14, -1, 17, 18, 19, 20], np.int64)
 _ADDS_SUBTYPE = np.array([0, 0, 0, 1, 1, 1, 0, 0, 0, 0, 0], np.bool_)
 
 
-@_jit
+@jit
 def group_roadgraph(xy, counts, feats, order):  # type: ignore[no-untyped-def]
     """Group samples as for tf.Example records: a stable sort by id (the samples of
     one feature, ``counts[k]`` of feature ``order[k]``, are contiguous, so the

@@ -40,11 +40,12 @@ from __future__ import annotations
 
 import sys
 
-import numba
 import numpy as np
 from llvmlite import ir
 from numba.core import types
 from numba.extending import intrinsic
+
+from rasterkit.jit import jit, leaf
 
 # Indices into the ``meta`` array the decoder fills: counts, then scalar fields.
 M_TRACKS, M_DMS, M_LANE_STATES, M_FEATURES, M_POINTS, M_TTP, M_OOI = 0, 1, 2, 3, 4, 5, 6
@@ -60,21 +61,6 @@ LANE, ROAD_LINE, ROAD_EDGE, STOP_SIGN, CROSSWALK, SPEED_BUMP, DRIVEWAY = 3, 4, 5
 
 _BAD = -1  # malformed input
 _FULL = -2  # capacity exceeded (cannot happen, see the module docstring)
-
-
-def _jit(fn=None, **options):  # type: ignore[no-untyped-def]
-    if fn is None:
-        return lambda f: _jit(f, **options)
-    try:
-        return numba.njit(cache=True, nogil=True, **options)(fn)
-    except RuntimeError as exc:  # no writable cache directory (read-only install, no HOME)
-        if "cannot cache" not in str(exc):
-            raise
-        return numba.njit(nogil=True, **options)(fn)
-
-
-# Helpers called only from compiled code: no Python wrapper (less to compile).
-_leaf = _jit(no_cpython_wrapper=True, no_cfunc_wrapper=True)
 
 
 @intrinsic
@@ -97,7 +83,7 @@ def _as_float32(typingctx, bits):  # type: ignore[no-untyped-def]
     return types.float32(types.uint32), codegen
 
 
-@_leaf
+@leaf
 def _varint(buf, pos, end):  # type: ignore[no-untyped-def]
     """(value, position after it); position -1 when truncated or longer than 10 bytes."""
     result = np.uint64(0)
@@ -113,7 +99,7 @@ def _varint(buf, pos, end):  # type: ignore[no-untyped-def]
     return result, _BAD
 
 
-@_leaf
+@leaf
 def _tag(buf, pos, end):  # type: ignore[no-untyped-def]
     """(field number, wire type, position after the tag); position -1 when malformed."""
     tag, pos = _varint(buf, pos, end)
@@ -124,7 +110,7 @@ def _tag(buf, pos, end):  # type: ignore[no-untyped-def]
     return field, wire, pos
 
 
-@_leaf
+@leaf
 def _length(buf, pos, end):  # type: ignore[no-untyped-def]
     """(end of a length-delimited value, its start); both -1 when it overruns ``end``."""
     n, pos = _varint(buf, pos, end)
@@ -133,13 +119,13 @@ def _length(buf, pos, end):  # type: ignore[no-untyped-def]
     return pos + np.int64(n), pos
 
 
-@_leaf
+@leaf
 def _int32(value):  # type: ignore[no-untyped-def]
     low = np.int64(value & np.uint64(0xFFFFFFFF))
     return low - 4294967296 if low >= 2147483648 else low
 
 
-@_leaf
+@leaf
 def _int64(value):  # type: ignore[no-untyped-def]
     if value >= np.uint64(9223372036854775808):
         return -np.int64(~value) - 1
@@ -169,7 +155,7 @@ if sys.byteorder == "little":
     _load64 = _unaligned_load(64)
     _load32 = _unaligned_load(32)
 
-    @_leaf
+    @leaf
     def _fixed(buf, pos, end, size):  # type: ignore[no-untyped-def]
         """(little-endian bits of a fixed32/fixed64 value, position after it)."""
         if pos + size > end:
@@ -180,7 +166,7 @@ if sys.byteorder == "little":
 
 else:  # assemble the bytes
 
-    @_leaf
+    @leaf
     def _fixed(buf, pos, end, size):  # type: ignore[no-untyped-def]
         """(little-endian bits of a fixed32/fixed64 value, position after it)."""
         if pos + size > end:
@@ -191,7 +177,7 @@ else:  # assemble the bytes
         return bits, pos + size
 
 
-@_leaf
+@leaf
 def _skip(buf, pos, end, wire):  # type: ignore[no-untyped-def]
     """Position after the value of a field of wire type ``wire``; -1 for groups
     (wire types 3/4: the caller hands such records to protobuf) and invalid types."""
@@ -210,7 +196,7 @@ def _skip(buf, pos, end, wire):  # type: ignore[no-untyped-def]
     return pos
 
 
-@_leaf
+@leaf
 def _point(buf, pos, end, out, row, ncols):  # type: ignore[no-untyped-def]
     """MapPoint: x, y (and z when ``ncols`` is 3) bits into ``out[row]``; fields not
     present are left as they are (a repeated singular message merges)."""
@@ -228,7 +214,7 @@ def _point(buf, pos, end, out, row, ncols):  # type: ignore[no-untyped-def]
     return pos
 
 
-@_leaf
+@leaf
 def _read_state(buf, pos, end, b64, b32):  # type: ignore[no-untyped-def]
     """One ObjectState of any layout, field by field: center_x/y bits into
     ``b64[0:2]``, length, width, heading, velocity_x/y bits into ``b32[0:5]`` (absent
@@ -242,7 +228,7 @@ def _read_state(buf, pos, end, b64, b32):  # type: ignore[no-untyped-def]
     return _read_state_fields(buf, pos, end, b64, b32)
 
 
-@_leaf
+@leaf
 def _read_state_fields(buf, pos, end, b64, b32):  # type: ignore[no-untyped-def]
     """:func:`_read_state` for any layout, field by field (``b64``/``b32`` zeroed)."""
     valid = 0
@@ -286,7 +272,7 @@ _FULL_VALUE_AT = np.array(
 )
 
 
-@_leaf
+@leaf
 def _full_state(buf, pos, end):  # type: ignore[no-untyped-def]
     """The field order (0: C++ order, 1: reverse) of the full state at ``pos:end``,
     or -1 when it is not one."""
@@ -303,7 +289,7 @@ def _full_state(buf, pos, end):  # type: ignore[no-untyped-def]
     return -1
 
 
-@_leaf
+@leaf
 def _invalid_state(buf, pos, end):  # type: ignore[no-untyped-def]
     """Whether the state at ``pos:end`` is WOMD's invalid one (center_z, valid false)."""
     if end - pos != 11:
@@ -318,7 +304,7 @@ T_ID, T_TYPE, T_START, T_END, T_STATES, T_VALID, T_CURRENT_VALID = 0, 1, 2, 3, 4
 CURRENT_STEP = 10
 
 
-@_leaf
+@leaf
 def _track(buf, pos, end, row, tracks, tcur, b64, b32):  # type: ignore[no-untyped-def]
     """A Track's summary (the ``tracks`` columns, and in ``tcur[row]`` the bits of
     center_x/y at the current step): all the slot choice needs. The states of the
@@ -381,7 +367,7 @@ def _track(buf, pos, end, row, tracks, tcur, b64, b32):  # type: ignore[no-untyp
     return pos
 
 
-@_jit
+@jit
 def choose_slots(tracks, tcur, modeled, sdc, slots):  # type: ignore[no-untyped-def]
     """Fill ``slots`` (-1: padding) as AddSdcAndAgentsStateFeatures orders tracks: the
     ``modeled`` ones (already sorted by id), then the others valid at the current
@@ -436,7 +422,7 @@ def choose_slots(tracks, tcur, modeled, sdc, slots):  # type: ignore[no-untyped-
     return -1
 
 
-@_jit
+@jit
 def fill_slots(buf, tracks, slots, xy, valid, length, width, heading, velocity, b64, b32):  # type: ignore[no-untyped-def]
     """Read the states of the track in each agent slot (``slots[a]``, -1: padding)
     into the scene's arrays: ``xy``/``velocity`` (A, steps, 2) and ``length``,
@@ -509,7 +495,7 @@ def fill_slots(buf, tracks, slots, xy, valid, length, width, heading, velocity, 
     return first_bad
 
 
-@_leaf
+@leaf
 def _lane_state(buf, pos, end, row, lints, lbits):  # type: ignore[no-untyped-def]
     """TrafficSignalLaneState: lane and state into ``lints[row]``, stop point x/y bits."""
     while pos < end:
@@ -536,7 +522,7 @@ def _lane_state(buf, pos, end, row, lints, lbits):  # type: ignore[no-untyped-de
     return pos
 
 
-@_leaf
+@leaf
 def _dynamic_state(buf, pos, end, row, dms, lints, lbits, meta):  # type: ignore[no-untyped-def]
     """DynamicMapState: the range of its lane states."""
     dms[row, 0] = meta[M_LANE_STATES]
@@ -567,7 +553,7 @@ def _dynamic_state(buf, pos, end, row, dms, lints, lbits, meta):  # type: ignore
     return pos
 
 
-@_leaf
+@leaf
 def _new_point(pbits, meta):  # type: ignore[no-untyped-def]
     """Append a zeroed point; its row, or -2 when full."""
     p = meta[M_POINTS]
@@ -580,7 +566,7 @@ def _new_point(pbits, meta):  # type: ignore[no-untyped-def]
     return p
 
 
-@_leaf
+@leaf
 def _feature_data(buf, pos, end, row, kind, feats, pbits, meta):  # type: ignore[no-untyped-def]
     """One member of MapFeature's oneof (a LaneCenter, RoadLine... message)."""
     if kind == LANE:
@@ -634,13 +620,13 @@ def _feature_data(buf, pos, end, row, kind, feats, pbits, meta):  # type: ignore
     return pos
 
 
-@_leaf
+@leaf
 def _full_point(buf, pos, end):  # type: ignore[no-untyped-def]
     """Whether the MapPoint at ``pos:end`` is x, y, z in field order (27 bytes)."""
     return end - pos == 27 and buf[pos] == 0x09 and buf[pos + 9] == 0x11 and buf[pos + 18] == 0x19
 
 
-@_leaf
+@leaf
 def _feature(buf, pos, end, row, feats, pbits, meta):  # type: ignore[no-untyped-def]
     """MapFeature: id, kind (0: no feature data), subtype (-1: unset), point range."""
     feats[row, 0] = 0
@@ -677,7 +663,7 @@ def _feature(buf, pos, end, row, feats, pbits, meta):  # type: ignore[no-untyped
     return pos
 
 
-@_leaf
+@leaf
 def _required(buf, pos, end, row, ttp):  # type: ignore[no-untyped-def]
     """RequiredPrediction: track_index and difficulty into ``ttp[row]``."""
     ttp[row, 0] = 0
@@ -701,7 +687,7 @@ def _required(buf, pos, end, row, ttp):  # type: ignore[no-untyped-def]
     return pos
 
 
-@_jit
+@jit
 def decode(buf, meta, tracks, tcur, b64, b32, dms, lints, lbits, feats, pbits, ttp, ooi):  # type: ignore[no-untyped-def]
     """Decode a serialized Scenario (a uint8 array) into the given arrays (see the
     module): the counts go to ``meta`` (zeroed here), the rows to the others, each
@@ -720,7 +706,7 @@ def decode(buf, meta, tracks, tcur, b64, b32, dms, lints, lbits, feats, pbits, t
     return meta[M_ERROR]
 
 
-@_leaf
+@leaf
 def _scenario(buf, meta, tracks, tcur, b64, b32, dms, lints, lbits, feats, pbits, ttp, ooi):  # type: ignore[no-untyped-def]
     """The top-level Scenario fields; the position where it stopped (negative: error)."""
     n = buf.shape[0]

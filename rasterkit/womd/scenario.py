@@ -118,6 +118,7 @@ from google.protobuf.message import DecodeError
 
 from rasterkit.errors import RecordError
 from rasterkit.scene import CURRENT, N_STEPS, Agents, Roadgraph, Scene, TrafficLights
+from rasterkit.womd.detect import UnknownFormatError, detect_format
 from rasterkit.womd.features import normalize_version
 from rasterkit.womd.parse import (
     FeatureError,
@@ -367,8 +368,6 @@ def _decode(raw: bytes, source: str | None, index: int | None) -> _Decoded:
 
 
 def _not_a_scenario(raw: bytes, detail: str) -> str:
-    from rasterkit.womd.formats import UnknownFormatError, detect_format
-
     try:
         kind = detect_format(raw)
     except UnknownFormatError:

@@ -12,12 +12,8 @@ torch = pytest.importorskip("torch")
 
 
 from motioncnn_model.model import MotionCNN  # noqa: E402
-from motioncnn_model.predict import (  # noqa: E402
-    PREDICTION_KEYS,
-    local_to_world,
-    predict,
-    save_predictions,
-)
+from motioncnn_model.predict import PREDICTION_KEYS, predict, save_predictions  # noqa: E402
+from rasterkit.frame import local_to_world  # noqa: E402
 from rasterkit.store import open_store  # noqa: E402
 
 

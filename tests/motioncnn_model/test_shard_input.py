@@ -22,13 +22,13 @@ from motioncnn_model.config import TrainConfig  # noqa: E402
 from motioncnn_model.dataset import MotionDataset  # noqa: E402
 from motioncnn_model.inputs import open_dataset  # noqa: E402
 from motioncnn_model.loader import BatchLoader  # noqa: E402
-from motioncnn_model.predict import local_to_world  # noqa: E402
 from motioncnn_model.sampler import EpochBatchSampler  # noqa: E402
 from motioncnn_model.shard_dataset import ShardDataset  # noqa: E402
 from motioncnn_model.train import Trainer  # noqa: E402
 from rasterkit import shard_index  # noqa: E402
 from rasterkit.convert import ConvertOptions, convert  # noqa: E402
 from rasterkit.errors import CorruptRecordError  # noqa: E402
+from rasterkit.frame import local_to_world  # noqa: E402
 from rasterkit.presets import PRESETS, RasterSpec, get_preset  # noqa: E402
 from rasterkit.scene import N_HISTORY  # noqa: E402
 from rasterkit.shard_index import ShardIndexError  # noqa: E402

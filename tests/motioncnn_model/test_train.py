@@ -19,13 +19,13 @@ torch = pytest.importorskip("torch")
 
 
 from motioncnn_model.checkpoint import (  # noqa: E402
-    atomic_link,
     atomic_save,
     load_checkpoint,
     rng_state,
     set_rng_state,
 )
 from motioncnn_model.config import FIXED_ON_RESUME, TrainConfig, check_resume  # noqa: E402
+from motioncnn_model.files import atomic_link  # noqa: E402
 from motioncnn_model.train import Trainer  # noqa: E402
 from rasterkit.executors import SINGLE_THREAD_ENV  # noqa: E402
 from rasterkit.options import declared_options, option  # noqa: E402

@@ -335,9 +335,7 @@ def test_memory_urls(synthetic_shard: Path) -> None:
         f.write(b"x")
     try:
         by_dir = resolve_inputs([root])
-        by_glob = resolve_inputs(
-            [f"{root}/*-00000-*", f"{root}/training.tfrecord-00001-of-00002"]
-        )
+        by_glob = resolve_inputs([f"{root}/*-00000-*", f"{root}/training.tfrecord-00001-of-00002"])
         assert by_dir == by_glob
         assert [u.rsplit("/", 1)[-1] for u in by_dir] == [
             "training.tfrecord-00000-of-00002",

@@ -1,0 +1,150 @@
+"""Which of WOMD's two record formats a record is, from its bytes alone.
+
+Below both readers (:mod:`rasterkit.womd.parse`, :mod:`rasterkit.womd.scenario`) and
+:mod:`rasterkit.womd.formats`, which reads either format: the Scenario reader uses it
+to say that a record it cannot read is a tf.Example.
+
+How detection decides (only the top-level wire fields are looked at, and at most
+the first :data:`MAX_FIELDS` of them, so it costs microseconds):
+
+* a tf.Example has one field, number 1 (``features``), length-delimited, whose
+  content begins like a ``Features`` map entry (field 1, length-delimited) or is
+  empty; it spans the whole record (or repeats, in a merged message). Any other
+  field has no place in a tf.Example.
+* a Scenario has its own top-level fields: 1 as a double (``timestamps_seconds``,
+  wire type 1; packed, wire type 2, it looks like the field of a tf.Example, but
+  its content does not begin like a map entry, and other fields follow), 2
+  ``tracks``, 5 ``scenario_id``, 7 ``dynamic_map_states``, 8 ``map_features``, 11
+  ``tracks_to_predict``, 12/13 (lidar, camera tokens) length-delimited, 4
+  ``objects_of_interest``, 6 ``sdc_track_index``, 10 ``current_time_index`` as
+  varints. One such field with its declared wire type among the first fields
+  makes the record a Scenario, provided those fields parse.
+* anything else (bytes that do not parse as protobuf fields, an empty record, a
+  message with neither shape) raises :class:`UnknownFormatError`.
+
+WOMD records of either kind always decide on their first field: a tf.Example
+record starts with its one ``features`` field, a Scenario with
+``timestamps_seconds`` (as in both real Scenario records checked) or another of
+its fields.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from rasterkit.errors import RecordError
+
+__all__ = ["FORMATS", "INPUT_FORMATS", "MAX_FIELDS", "RecordFormat", "UnknownFormatError"]
+__all__ += ["detect_format"]
+
+RecordFormat = Literal["tf_example", "scenario"]
+#: The record formats, as :func:`detect_format` names them.
+FORMATS: tuple[str, ...] = ("tf_example", "scenario")
+#: What a reader may be told a shard holds: a format, or ``"auto"`` (detected).
+INPUT_FORMATS: tuple[str, ...] = ("auto", *FORMATS)
+#: The most top-level fields :func:`detect_format` reads before deciding.
+MAX_FIELDS = 16
+
+# Top-level Scenario fields (scenario.proto) and their wire types.
+_SCENARIO_FIELDS = {
+    (1, 1),  # timestamps_seconds (double, unpacked)
+    (2, 2),  # tracks
+    (4, 0),  # objects_of_interest (int32, unpacked)
+    (4, 2),  # objects_of_interest (packed)
+    (5, 2),  # scenario_id
+    (6, 0),  # sdc_track_index
+    (7, 2),  # dynamic_map_states
+    (8, 2),  # map_features
+    (10, 0),  # current_time_index
+    (11, 2),  # tracks_to_predict
+    (12, 2),  # compressed_frame_laser_data
+    (13, 2),  # frame_camera_tokens
+}
+
+
+class UnknownFormatError(RecordError):
+    """A record that is neither a tf.Example nor a Scenario."""
+
+
+def _varint(raw: bytes, pos: int, end: int) -> tuple[int, int]:
+    result = shift = 0
+    while True:
+        if pos >= end or shift > 63:
+            raise ValueError("truncated or overlong varint")
+        byte = raw[pos]
+        pos += 1
+        result |= (byte & 0x7F) << shift
+        if byte < 0x80:
+            return result, pos
+        shift += 7
+
+
+def _fields(
+    raw: bytes, limit: int, pos: int = 0, n: int | None = None
+) -> list[tuple[int, int, int, int]]:
+    """The first ``limit`` fields of the message in ``raw[pos:n]`` (the whole record
+    by default): (number, wire type, value start, value end)."""
+    out = []
+    n = len(raw) if n is None else n
+    while pos < n and len(out) < limit:
+        tag, pos = _varint(raw, pos, n)
+        number, wire = tag >> 3, tag & 7
+        if number == 0:
+            raise ValueError("field number 0")
+        start = pos
+        if wire == 0:
+            _, pos = _varint(raw, pos, n)
+        elif wire == 1:
+            pos += 8
+        elif wire == 2:
+            length, start = _varint(raw, pos, n)
+            pos = start + length
+        elif wire == 5:
+            pos += 4
+        else:  # groups (never in WOMD records) and invalid wire types
+            raise ValueError(f"wire type {wire}")
+        if pos > n:
+            raise ValueError("field past the end of the record")
+        out.append((number, wire, start, pos))
+    return out
+
+
+def _features_content(raw: bytes, start: int, end: int) -> bool:
+    """Whether ``raw[start:end]`` begins like a Features message (a map entry) or is
+    empty."""
+    if start == end:
+        return True
+    try:
+        (first,) = _fields(raw, 1, start, end)
+    except ValueError:
+        return False
+    return first[:2] == (1, 2)
+
+
+def detect_format(
+    raw: bytes, *, source: str | None = None, index: int | None = None
+) -> RecordFormat:
+    """``"tf_example"`` or ``"scenario"``: the format of one WOMD record (see the
+    module for how it decides). Raises :class:`UnknownFormatError`, naming
+    ``source`` and ``index``, for a record of neither format."""
+    raw = bytes(raw)
+    try:
+        fields = _fields(raw, MAX_FIELDS)
+    except ValueError as exc:
+        raise UnknownFormatError(
+            f"record is neither a tf.Example nor a Scenario (not protobuf: {exc})", source, index
+        ) from None
+    if not fields:
+        raise UnknownFormatError("empty record: neither a tf.Example nor a Scenario", source, index)
+    if all((f[0], f[1]) == (1, 2) for f in fields):
+        if all(_features_content(raw, f[2], f[3]) for f in fields):
+            return "tf_example"
+    elif any((f[0], f[1]) in _SCENARIO_FIELDS for f in fields):
+        return "scenario"
+    raise UnknownFormatError(
+        "record is neither a tf.Example nor a Scenario (top-level fields "
+        + ", ".join(f"{f[0]}/wire type {f[1]}" for f in fields[:4])
+        + ")",
+        source,
+        index,
+    )
