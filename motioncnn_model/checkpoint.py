@@ -26,12 +26,14 @@ from typing import Any
 import numpy as np
 import torch
 
-from motioncnn_model.files import atomic_write, file_kind
+from motioncnn_model.files import atomic_link, atomic_write, atomic_write_bytes, file_kind
 from motioncnn_model.model import MotionCNN
 
 __all__ = [
     "CHECKPOINT_FORMAT",
+    "atomic_link",  # from motioncnn_model.files, where it lives
     "atomic_save",
+    "atomic_write_bytes",  # likewise
     "load_checkpoint",
     "load_model",
     "rng_state",

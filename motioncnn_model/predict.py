@@ -43,7 +43,9 @@ from motioncnn_model.sampler import EpochBatchSampler
 from rasterkit.frame import local_to_world
 from rasterkit.reading import ConvertOptions
 
-__all__ = ["PREDICTION_KEYS", "predict", "save_predictions"]
+#: ``local_to_world`` lives in :mod:`rasterkit.frame`; it is here too, where predictions
+#: are made world coordinates.
+__all__ = ["PREDICTION_KEYS", "local_to_world", "predict", "save_predictions"]
 
 PREDICTION_KEYS = (
     "confidences",

@@ -36,6 +36,7 @@ __all__ = [
     "prediction_grid",
     "render_predictions",
     "sample_prediction_figure",
+    "world_to_agent",
 ]
 
 #: RGB colour of mode k is ``MODE_COLOURS[k % 6]``; none of them occurs in a composite.
@@ -61,6 +62,13 @@ RASTER_ORIGIN: tuple[int, int] = (_MARGIN, _TITLE_H)
 def mode_colour(k: int) -> tuple[int, int, int]:
     """The RGB colour of mode ``k``."""
     return MODE_COLOURS[k % len(MODE_COLOURS)]
+
+
+def world_to_agent(world_xy: np.ndarray, current_xy: np.ndarray, yaw: float) -> np.ndarray:
+    """World positions ``[..., 2]`` in one sample's agent frame
+    (:func:`rasterkit.frame.world_to_local` of that one frame)."""
+    world = np.asarray(world_xy, dtype=np.float64)
+    return world_to_local(world[None], np.asarray(current_xy)[None], np.asarray([yaw]))[0]
 
 
 def agent_to_pixel(
@@ -241,11 +249,7 @@ def sample_prediction_figure(
     preds = Predictions.load(predictions)
     sample = store[index]
     row = _matched_row(preds, sample, index)
-    local = world_to_local(
-        np.asarray(preds.trajectories_world[row])[None],
-        np.asarray(sample["current_xy"])[None],
-        np.asarray([sample["yaw"]]),
-    )[0]
+    local = world_to_agent(preds.trajectories_world[row], sample["current_xy"], sample["yaw"])
     return prediction_figure(
         sample,
         store.channel_names,

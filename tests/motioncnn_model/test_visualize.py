@@ -16,9 +16,9 @@ from motioncnn_model.visualize import (
     prediction_grid,
     render_predictions,
     sample_prediction_figure,
+    world_to_agent,
 )
 from rasterkit import viz
-from rasterkit.frame import world_to_local
 from rasterkit_cli.motioncnn_visualize import visualize_command
 
 SCALE = 3
@@ -56,11 +56,6 @@ def figure_pixel(store, local_xy: np.ndarray) -> tuple[int, int]:
     """(row, column) in a figure of agent-frame metres ``local_xy`` (2,)."""
     x, y = agent_to_pixel(local_xy, store.raster_spec["geometry"], SCALE)
     return round(y) + RASTER_ORIGIN[1], round(x) + RASTER_ORIGIN[0]
-
-
-def world_to_agent(world: np.ndarray, current_xy: np.ndarray, yaw: float) -> np.ndarray:
-    """``rasterkit.frame.world_to_local`` of one sample's frame (what visualize uses)."""
-    return world_to_local(np.asarray(world)[None], np.asarray(current_xy)[None], [yaw])[0]
 
 
 def test_world_to_agent_inverts_the_store_frame(rotation, store):
