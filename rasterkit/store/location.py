@@ -1,8 +1,10 @@
 """Where a store lives: a local directory or an fsspec URL.
 
-:class:`Location` gives the writer and the reader the few file operations they need
-(read, write, list, remove, rename, sizes) with one code path per kind of storage:
-plain ``os`` calls on local paths, fsspec (batched where it can) elsewhere.
+:class:`Location` is the interface: the few file operations the writer and the
+reader need (read, write, list, remove, rename, sizes). ``Location(url)`` makes the
+implementation the URL needs: :class:`LocalLocation` (plain ``os`` calls on a local
+path or ``file://`` URL) or :class:`FsspecLocation` (any other fsspec URL; batched
+calls where fsspec has them). Both hold no open handles and pickle.
 """
 
 from __future__ import annotations
@@ -12,37 +14,176 @@ import json
 import os
 import shutil
 import uuid
+from abc import ABC, abstractmethod
 from collections.abc import Mapping
 from typing import Any
 
 import zarr
 
-__all__ = ["Location"]
+__all__ = ["FsspecLocation", "LocalLocation", "Location"]
 
 #: Local paths are committed by renaming a temporary directory. Tests switch this
 #: off to exercise the protocol used on object stores (commit marker written last).
 _RENAME_LOCAL = True
 
 
-class Location:
-    """Where a store lives: a local directory or an fsspec URL, with the file operations
-    the writer and reader need. Holds no open handles until used; picklable."""
+def _is_local(url: str) -> bool:
+    return ("://" not in url) or url.split("://", 1)[0] in ("file", "local")
+
+
+class Location(ABC):
+    """Where a store lives, with the file operations the writer and reader need.
+
+    ``Location(url)`` returns a :class:`LocalLocation` or an :class:`FsspecLocation`.
+    ``url`` is what was given; ``root`` the path of the store's root on its file
+    system; ``local`` whether it is a local path; ``can_rename`` whether a part is
+    committed by renaming its temporary directory (local paths).
+    """
+
+    url: str
+    root: str
+    local: bool = False
+
+    def __new__(cls, url: str | os.PathLike[str] | None = None) -> Location:
+        if cls is Location:  # the implementation the URL needs
+            cls = LocalLocation if _is_local(os.fspath(url or "")) else FsspecLocation
+        return super().__new__(cls)
+
+    @property
+    def can_rename(self) -> bool:
+        """Whether a part is committed by renaming its temporary directory."""
+        return False
+
+    def path(self, key: str) -> str:
+        """The full path of ``key`` (a '/'-separated key relative to the store root)."""
+        return f"{self.root}/{key}" if key else self.root
+
+    def read_json(self, key: str) -> Any:
+        """The JSON document at ``key``."""
+        return json.loads(self.read(key))
+
+    def du(self, key: str = "") -> int:
+        """Bytes stored under ``key`` (one listing on fsspec, a walk on local paths)."""
+        return sum(self.file_sizes(key).values())
+
+    def count_files(self, key: str = "") -> int:
+        """Number of files (objects) under ``key`` (one listing on fsspec)."""
+        return len(self.file_sizes(key))
+
+    @abstractmethod
+    def zarr_store(self, read_only: bool = False) -> Any:
+        """A zarr store object rooted at the store."""
+
+    @abstractmethod
+    def exists(self, key: str) -> bool:
+        """Whether ``key`` (a file or a directory) exists."""
+
+    @abstractmethod
+    def read(self, key: str) -> bytes:
+        """The bytes at ``key`` (FileNotFoundError if absent)."""
+
+    @abstractmethod
+    def write(self, key: str, data: bytes) -> None:
+        """Write ``data`` at ``key`` (whole; atomically on local paths)."""
+
+    @abstractmethod
+    def write_many(self, files: Mapping[str, bytes]) -> None:
+        """Write several keys (one batched call on fsspec)."""
+
+    @abstractmethod
+    def listdir(self, key: str) -> list[str]:
+        """Names (not paths) directly under ``key``; empty if it does not exist."""
+
+    @abstractmethod
+    def remove(self, key: str) -> None:
+        """Remove ``key`` and everything under it; no error if absent."""
+
+    @abstractmethod
+    def rename(self, src: str, dst: str) -> None:
+        """Rename ``src`` to ``dst`` (where :attr:`can_rename`)."""
+
+    @abstractmethod
+    def file_sizes(self, key: str) -> dict[str, int]:
+        """Every file under ``key`` as {key relative to ``key``: size in bytes}; empty
+        if ``key`` does not exist."""
+
+
+class LocalLocation(Location):
+    """A store on a local file system (a path or a ``file://`` URL)."""
+
+    local = True
 
     def __init__(self, url: str | os.PathLike[str]):
         text = os.fspath(url)
-        protocol = text.split("://", 1)[0] if "://" in text else "file"
         self.url = text
-        self.local = protocol in ("file", "local")
-        if self.local:
-            path = text.split("://", 1)[1] if "://" in text else text
-            self.root = os.path.abspath(os.path.expanduser(path))
-        else:
-            self.root = ""
-        #: Whether a part is committed by renaming its temporary directory.
-        self.can_rename = self.local and _RENAME_LOCAL
+        path = text.split("://", 1)[1] if "://" in text else text
+        self.root = os.path.abspath(os.path.expanduser(path))
+
+    @property
+    def can_rename(self) -> bool:
+        return _RENAME_LOCAL
+
+    def zarr_store(self, read_only: bool = False) -> Any:
+        return zarr.storage.LocalStore(self.root, read_only=read_only)
+
+    def exists(self, key: str) -> bool:
+        return os.path.exists(self.path(key))
+
+    def read(self, key: str) -> bytes:
+        with open(self.path(key), "rb") as f:
+            return f.read()
+
+    def write(self, key: str, data: bytes) -> None:
+        """Write ``data`` at ``key`` atomically (a temporary file renamed into place)."""
+        path = self.path(key)
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        tmp = f"{path}.{uuid.uuid4().hex[:8]}.partial"
+        with open(tmp, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+
+    def write_many(self, files: Mapping[str, bytes]) -> None:
+        for key, data in files.items():
+            self.write(key, data)
+
+    def listdir(self, key: str) -> list[str]:
+        try:
+            return sorted(os.listdir(self.path(key)))
+        except FileNotFoundError:
+            return []
+
+    def remove(self, key: str) -> None:
+        path = self.path(key)
+        if os.path.isdir(path):
+            shutil.rmtree(path, ignore_errors=True)
+        elif os.path.exists(path):
+            os.remove(path)
+
+    def rename(self, src: str, dst: str) -> None:
+        """Rename ``src`` to ``dst`` (atomic within one file system)."""
+        os.replace(self.path(src), self.path(dst))
+
+    def file_sizes(self, key: str) -> dict[str, int]:
+        """A directory walk."""
+        out: dict[str, int] = {}
+        base = self.path(key)
+        for dirpath, _dirs, files in os.walk(base):
+            rel = os.path.relpath(dirpath, base).replace(os.sep, "/")
+            for name in files:
+                with contextlib.suppress(FileNotFoundError):
+                    size = os.stat(os.path.join(dirpath, name)).st_size
+                    out[name if rel == "." else f"{rel}/{name}"] = size
+        return out
+
+
+class FsspecLocation(Location):
+    """A store behind an fsspec URL (an object store, ``memory://``, ...): no rename,
+    batched reads and writes where fsspec has them."""
+
+    def __init__(self, url: str | os.PathLike[str]):
+        self.url = os.fspath(url)
         self._fs: Any = None
-        if not self.local:
-            self.root = self._fs_and_path()[1]
+        self.root = self._fs_and_path()[1]
 
     def _fs_and_path(self) -> tuple[Any, str]:
         import fsspec
@@ -53,7 +194,7 @@ class Location:
 
     @property
     def fs(self) -> Any:
-        """The fsspec filesystem (remote stores only)."""
+        """The fsspec file system."""
         if self._fs is None:
             self._fs_and_path()
         return self._fs
@@ -63,60 +204,24 @@ class Location:
         state["_fs"] = None
         return state
 
-    def path(self, key: str) -> str:
-        """The full path of ``key`` (a '/'-separated key relative to the store root)."""
-        return f"{self.root}/{key}" if key else self.root
-
     def zarr_store(self, read_only: bool = False) -> Any:
-        """A zarr store object rooted at the store."""
-        if self.local:
-            return zarr.storage.LocalStore(self.root, read_only=read_only)
         return zarr.storage.FsspecStore.from_url(self.url, read_only=read_only)
 
     def exists(self, key: str) -> bool:
-        """Whether ``key`` (a file or a directory) exists."""
-        if self.local:
-            return os.path.exists(self.path(key))
         return bool(self.fs.exists(self.path(key)))
 
     def read(self, key: str) -> bytes:
-        """The bytes at ``key`` (FileNotFoundError if absent)."""
-        if self.local:
-            with open(self.path(key), "rb") as f:
-                return f.read()
         return bytes(self.fs.cat_file(self.path(key)))
 
-    def read_json(self, key: str) -> Any:
-        """The JSON document at ``key``."""
-        return json.loads(self.read(key))
+    def write(self, key: str, data: bytes) -> None:
+        """One object PUT."""
+        self.fs.pipe_file(self.path(key), data)
 
     def write_many(self, files: Mapping[str, bytes]) -> None:
-        """Write several keys; one batched call on remote file systems."""
-        if self.local:
-            for key, data in files.items():
-                self.write(key, data)
-        elif files:
+        if files:
             self.fs.pipe({self.path(k): v for k, v in files.items()})
 
-    def write(self, key: str, data: bytes) -> None:
-        """Write ``data`` at ``key``; atomic on local paths (tmp file + rename)."""
-        if self.local:
-            path = self.path(key)
-            os.makedirs(os.path.dirname(path), exist_ok=True)
-            tmp = f"{path}.{uuid.uuid4().hex[:8]}.partial"
-            with open(tmp, "wb") as f:
-                f.write(data)
-            os.replace(tmp, path)
-        else:
-            self.fs.pipe_file(self.path(key), data)
-
     def listdir(self, key: str) -> list[str]:
-        """Names (not paths) directly under ``key``; empty if it does not exist."""
-        if self.local:
-            try:
-                return sorted(os.listdir(self.path(key)))
-            except FileNotFoundError:
-                return []
         base = self.path(key).rstrip("/")
         try:
             entries = self.fs.ls(base, detail=False)
@@ -131,40 +236,16 @@ class Location:
         return sorted(n for n in names if n)
 
     def remove(self, key: str) -> None:
-        """Remove ``key`` and everything under it; no error if absent."""
-        if self.local:
-            path = self.path(key)
-            if os.path.isdir(path):
-                shutil.rmtree(path, ignore_errors=True)
-            elif os.path.exists(path):
-                os.remove(path)
-            return
         path = self.path(key)
         if self.fs.exists(path):
             self.fs.rm(path, recursive=True)
 
     def rename(self, src: str, dst: str) -> None:
-        """Rename ``src`` to ``dst`` (local paths only: atomic within one file system)."""
-        os.replace(self.path(src), self.path(dst))
-
-    def du(self, key: str = "") -> int:
-        """Bytes stored under ``key`` (one listing on fsspec, a walk on local paths)."""
-        return sum(self.file_sizes(key).values())
+        raise NotImplementedError(f"{self.url}: an fsspec store is committed without rename")
 
     def file_sizes(self, key: str) -> dict[str, int]:
-        """Every file under ``key`` as {key relative to ``key``: size in bytes}; one
-        listing (``find``) on fsspec, a directory walk on local paths. Empty if
-        ``key`` does not exist."""
+        """One listing (``find``)."""
         out: dict[str, int] = {}
-        if self.local:
-            base = self.path(key)
-            for dirpath, _dirs, files in os.walk(base):
-                rel = os.path.relpath(dirpath, base).replace(os.sep, "/")
-                for name in files:
-                    with contextlib.suppress(FileNotFoundError):
-                        size = os.stat(os.path.join(dirpath, name)).st_size
-                        out[name if rel == "." else f"{rel}/{name}"] = size
-            return out
         base = self.path(key).rstrip("/")
         try:
             found = self.fs.find(base, detail=True)
@@ -176,7 +257,3 @@ class Location:
             if rel.startswith(strip) and info.get("type", "file") == "file":
                 out[rel[len(strip) :]] = int(info.get("size") or 0)
         return out
-
-    def count_files(self, key: str = "") -> int:
-        """Number of files (objects) under ``key`` (one listing on fsspec)."""
-        return len(self.file_sizes(key))

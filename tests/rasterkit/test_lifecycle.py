@@ -34,7 +34,7 @@ from rasterkit.executors import (
 from rasterkit.presets import get_preset
 from rasterkit.store import open_store
 from rasterkit.store.format import committed_parts, read_root_attrs
-from rasterkit.store.location import Location
+from rasterkit.store.location import LocalLocation, Location
 from rasterkit.store.lock import StoreLock, StoreLockedError, lock_path, read_lock
 from rasterkit.womd import write_example_dataset
 from rasterkit_cli.rasterkit import main as cli
@@ -552,7 +552,7 @@ def test_a_read_only_output_directory_is_one_line(shards, tmp_path):
 
 
 def test_disk_full_stops_the_run_in_one_line(shards, tmp_path, monkeypatch):
-    write = Location.write
+    write = LocalLocation.write
     parts_written = []
 
     def full_disk(self, key: str, data: bytes) -> None:
@@ -561,7 +561,7 @@ def test_disk_full_stops_the_run_in_one_line(shards, tmp_path, monkeypatch):
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), self.path(key))
         write(self, key, data)
 
-    monkeypatch.setattr(Location, "write", full_disk)
+    monkeypatch.setattr(LocalLocation, "write", full_disk)
     out = tmp_path / "full.zarr"
     r = CliRunner().invoke(cli, ["convert", *shards, str(out), "-j", "1", "-q"])
     line = _one_error_line(r)
