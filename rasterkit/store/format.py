@@ -537,13 +537,11 @@ def committed_parts(loc: Location) -> list[PartInfo]:
     """Committed parts (a name not starting with '.' and a group ``zarr.json`` with
     ``complete: true``), by name. One read per part, one batched ``cat`` on fsspec."""
     names = [n for n in loc.listdir(PARTS_GROUP) if not n.startswith(".") and n != "zarr.json"]
-    infos: list[PartInfo | None] = []
-    if loc.local:
-        infos = [committed_part(loc, name) for name in names]
-    elif names:
-        blobs = loc.fs.cat([loc.path(part_meta_key(n)) for n in names], on_error="omit")
-        for path, blob in blobs.items():
-            name = str(path).rstrip("/").split("/")[-2]
-            if name in names and not isinstance(blob, BaseException):
-                infos.append(part_info(name, blob))
+    infos = []
+    for name, blob in zip(names, loc.read_each([part_meta_key(n) for n in names])):
+        if isinstance(blob, (FileNotFoundError, NotADirectoryError)):
+            continue  # not (or no longer) a part
+        if isinstance(blob, BaseException):
+            raise blob
+        infos.append(part_info(name, blob))
     return sorted((p for p in infos if p is not None), key=lambda p: p.name)

@@ -15,12 +15,23 @@ import os
 import shutil
 import uuid
 from abc import ABC, abstractmethod
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import zarr
 
-__all__ = ["FsspecLocation", "LocalLocation", "Location"]
+__all__ = ["FsspecLocation", "LocalLocation", "Location", "Range", "whole"]
+
+#: A byte range of a store file: (key, start, nbytes); a negative start counts from
+#: the end of the file (the last ``-start`` bytes, ``nbytes`` of them); a start of
+#: None is the whole file.
+Range = tuple[str, "int | None", int]
+
+
+def whole(key: str) -> Range:
+    """The range of all of file ``key``."""
+    return key, None, 0
+
 
 #: Local paths are committed by renaming a temporary directory. Tests switch this
 #: off to exercise the protocol used on object stores (commit marker written last).
@@ -107,6 +118,17 @@ class Location(ABC):
         """Every file under ``key`` as {key relative to ``key``: size in bytes}; empty
         if ``key`` does not exist."""
 
+    @abstractmethod
+    def read_each(self, keys: list[str]) -> list[Any]:
+        """The bytes of each key, or the exception reading it raised
+        (FileNotFoundError where absent): one concurrent ``cat`` on fsspec."""
+
+    @abstractmethod
+    def read_ranges(self, ranges: Sequence[Range], files: Any = None) -> list[Any]:
+        """The bytes of each :data:`Range`, or the exception reading it raised:
+        positional reads through ``files`` (an ``OpenFiles`` descriptor cache) on local
+        storage, one concurrent ``cat_ranges`` on fsspec (latency overlaps)."""
+
 
 class LocalLocation(Location):
     """A store on a local file system (a path or a ``file://`` URL)."""
@@ -173,6 +195,24 @@ class LocalLocation(Location):
                 with contextlib.suppress(FileNotFoundError):
                     size = os.stat(os.path.join(dirpath, name)).st_size
                     out[name if rel == "." else f"{rel}/{name}"] = size
+        return out
+
+    def read_each(self, keys: list[str]) -> list[Any]:
+        out: list[Any] = []
+        for key in keys:
+            try:
+                out.append(self.read(key))
+            except OSError as exc:
+                out.append(exc)
+        return out
+
+    def read_ranges(self, ranges: Sequence[Range], files: Any = None) -> list[Any]:
+        out: list[Any] = []
+        for key, start, nbytes in ranges:
+            try:
+                out.append(self.read(key) if start is None else files.pread(key, nbytes, start))
+            except Exception as exc:
+                out.append(exc)
         return out
 
 
@@ -257,3 +297,31 @@ class FsspecLocation(Location):
             if rel.startswith(strip) and info.get("type", "file") == "file":
                 out[rel[len(strip) :]] = int(info.get("size") or 0)
         return out
+
+    def read_each(self, keys: list[str]) -> list[Any]:
+        if not keys:
+            return []
+        paths = [self.path(k) for k in keys]
+        try:
+            blobs = self.fs.cat(paths, on_error="return")
+        except FileNotFoundError:  # every path absent
+            blobs = {}
+        strip = self.fs._strip_protocol
+        found = {strip(str(p)): b for p, b in blobs.items()}
+        out: list[Any] = []
+        for path in paths:
+            blob = found.get(strip(path), FileNotFoundError(path))
+            out.append(blob if isinstance(blob, BaseException) else bytes(blob))
+        return out
+
+    def read_ranges(self, ranges: Sequence[Range], files: Any = None) -> list[Any]:
+        if not ranges:
+            return []
+        paths = [self.path(key) for key, _, _ in ranges]
+        starts = [start for _, start, _ in ranges]
+        ends = [None if s is None or s < 0 else s + n for _, s, n in ranges]
+        try:
+            blobs = self.fs.cat_ranges(paths, starts, ends, on_error="return")
+        except Exception as exc:  # a file system that raises for the batch
+            return [exc] * len(ranges)
+        return [b if isinstance(b, BaseException) else bytes(b) for b in blobs]

@@ -40,7 +40,7 @@ from rasterkit.store.format import (
     part_meta_key,
     unpack_records,
 )
-from rasterkit.store.location import Location
+from rasterkit.store.location import Location, Range, whole
 from rasterkit.store.shards import ShardedRaster
 
 __all__ = ["OpenFiles", "PartRasters", "PartReader"]
@@ -99,40 +99,6 @@ def damaged(where: str, exc: BaseException) -> DamagedStoreError:
         return exc
     reason = str(exc) if isinstance(exc, StoreError) else f"{type(exc).__name__}: {exc}"
     return DamagedStoreError(f"{where}: {reason}")
-
-
-#: A byte range of a store file: (key, start, nbytes); a negative start counts from
-#: the end of the file (the last ``-start`` bytes, ``nbytes`` of them); a start of
-#: None is the whole file.
-Range = tuple[str, int | None, int]
-
-
-def whole(key: str) -> Range:
-    """The range of all of file ``key``."""
-    return key, None, 0
-
-
-def read_ranges(loc: Location, files: OpenFiles, ranges: Sequence[Range]) -> list[Any]:
-    """The bytes of each range, or the exception reading it raised: positional reads on
-    local storage, one concurrent ``cat_ranges`` on fsspec (latency overlaps)."""
-    if loc.local:
-        out: list[Any] = []
-        for key, start, nbytes in ranges:
-            try:
-                out.append(loc.read(key) if start is None else files.pread(key, nbytes, start))
-            except Exception as exc:
-                out.append(exc)
-        return out
-    if not ranges:
-        return []
-    paths = [loc.path(key) for key, _, _ in ranges]
-    starts = [start for _, start, _ in ranges]
-    ends = [None if start is None or start < 0 else start + nbytes for _, start, nbytes in ranges]
-    try:
-        blobs = loc.fs.cat_ranges(paths, starts, ends, on_error="return")
-    except Exception as exc:  # a file system that raises for the batch
-        return [exc] * len(ranges)
-    return [b if isinstance(b, BaseException) else bytes(b) for b in blobs]
 
 
 class PartRasters:
@@ -313,7 +279,7 @@ class PartReader:
             return
         if blobs is None:
             keys = self.first_keys()
-            blobs = dict(zip(keys, read_ranges(self._loc, self._files, [whole(k) for k in keys])))
+            blobs = dict(zip(keys, self._loc.read_ranges([whole(k) for k in keys], self._files)))
         meta = check_marker(self._loc, self.info, blobs[part_meta_key(self.info.name)])
         layouts = meta.get("records") or {}
         out: dict[str, dict[str, np.ndarray]] = {}

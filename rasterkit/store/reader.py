@@ -34,8 +34,8 @@ from rasterkit.store.format import (
     raster_meta,
     read_root_attrs,
 )
-from rasterkit.store.location import Location
-from rasterkit.store.parts import OpenFiles, PartReader, read_ranges, whole
+from rasterkit.store.location import Location, whole
+from rasterkit.store.parts import OpenFiles, PartReader
 
 __all__ = ["CompressedRasters", "Store", "open_store"]
 
@@ -249,7 +249,7 @@ class Store:
         keys = {p: self._part(p).first_keys() for p in load}
         ranges = [whole(key) for p in load for key in keys[p]]
         ranges += [self._part(p).rasters.index_range(s) for p, s in indices]
-        blobs = read_ranges(self._loc, self._fds, ranges)
+        blobs = self._loc.read_ranges(ranges, self._fds)
         got = dict(zip((r[0] for r in ranges[: len(ranges) - len(indices)]), blobs))
         for p in load:
             self._part(p).load(got)
@@ -365,7 +365,7 @@ class Store:
             if r is not None:
                 wanted.append((k, r))
         out: list[bytes | None] = [None] * len(located)
-        for (k, r), blob in zip(wanted, read_ranges(self._loc, self._fds, [r for _, r in wanted])):
+        for (k, r), blob in zip(wanted, self._loc.read_ranges([r for _, r in wanted], self._fds)):
             p, j = located[k]
             out[k] = rasters[p].checked(j, r, blob)
         return out

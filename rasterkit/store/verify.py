@@ -341,14 +341,8 @@ def _check_checksums(
 def _read_files(
     loc: Location, prefix: str, files: Mapping[str, tuple[int, str | None]]
 ) -> Iterator[tuple[str, bytes | BaseException]]:
-    """(key, bytes or the error) of each file; batched ``cat`` calls on fsspec."""
-    if loc.local:
-        for key in files:
-            try:
-                yield key, loc.read(f"{prefix}/{key}")
-            except OSError as exc:
-                yield key, exc
-        return
+    """(key, bytes or the error) of each file, read in batches of about
+    :data:`_BATCH_BYTES` (one concurrent ``cat`` each on fsspec)."""
     batch: list[str] = []
     size = 0
     keys = list(files)
@@ -356,11 +350,7 @@ def _read_files(
         batch.append(key)
         size += files[key][0]
         if size >= _BATCH_BYTES or i == len(keys) - 1:
-            paths = {loc.path(f"{prefix}/{k}"): k for k in batch}
-            blobs = loc.fs.cat(list(paths), on_error="return")
-            for path, k in paths.items():
-                blob = blobs.get(path, FileNotFoundError(path))
-                yield k, blob if isinstance(blob, BaseException) else bytes(blob)
+            yield from zip(batch, loc.read_each([f"{prefix}/{k}" for k in batch]))
             batch, size = [], 0
 
 
