@@ -40,7 +40,7 @@ from rasterkit.store.format import (
     part_meta_key,
     unpack_records,
 )
-from rasterkit.store.location import Location, Range, whole
+from rasterkit.store.location import Location, Range
 from rasterkit.store.shards import ShardedRaster
 
 __all__ = ["OpenFiles", "PartRasters", "PartReader"]
@@ -279,7 +279,7 @@ class PartReader:
             return
         if blobs is None:
             keys = self.first_keys()
-            blobs = dict(zip(keys, self._loc.read_ranges([whole(k) for k in keys], self._files)))
+            blobs = dict(zip(keys, self._loc.read_each(keys)))
         meta = check_marker(self._loc, self.info, blobs[part_meta_key(self.info.name)])
         layouts = meta.get("records") or {}
         out: dict[str, dict[str, np.ndarray]] = {}
@@ -291,7 +291,7 @@ class PartReader:
                 raise DamagedStoreError(f"{where}: the part's zarr.json: {exc}") from None
             n = self._length(level)
             if not n:
-                out[level] = {k: v[:0] for k, v in unpack_records(b"", dtype).items()}
+                out[level] = unpack_records(b"", dtype)
                 continue
             chunk = f"{array}/{chunk_keys(array, 1)[0]}"
             blob = blobs.get(f"{self._prefix}/{chunk}", FileNotFoundError(chunk))

@@ -80,7 +80,8 @@ class Store:
         self._len = int(self._starts[-1])
         self._shape = self.raster_shape
         shard = int(self._attrs.get("shard_samples", DEFAULT_SHARD_SAMPLES))
-        self._raster_meta = raster_meta(0, self._dims(), shard, self._attrs["raster_codec"])
+        self._dim_map = self._dims()
+        self._raster_meta = raster_meta(0, self._dim_map, shard, self._attrs["raster_codec"])
         self._reset_handles()
 
     def _reset_handles(self) -> None:
@@ -230,7 +231,7 @@ class Store:
         reader = self._readers.get(p)
         if reader is None:
             reader = PartReader(
-                self._loc, self._fds, self._parts[p], self._fast, self._raster_meta, self._dims()
+                self._loc, self._fds, self._parts[p], self._fast, self._raster_meta, self._dim_map
             )
             self._readers[p] = reader
         return reader
@@ -246,14 +247,14 @@ class Store:
         """One round of reads: the first read of parts ``load`` (commit marker and small
         fields) and the raster shard indices ``indices`` ((part, shard) pairs), all at
         once (local: one after another; fsspec: one concurrent ``cat_ranges``)."""
-        keys = {p: self._part(p).first_keys() for p in load}
-        ranges = [whole(key) for p in load for key in keys[p]]
+        keys = [key for p in load for key in self._part(p).first_keys()]
+        ranges = [whole(key) for key in keys]
         ranges += [self._part(p).rasters.index_range(s) for p, s in indices]
         blobs = self._loc.read_ranges(ranges, self._fds)
-        got = dict(zip((r[0] for r in ranges[: len(ranges) - len(indices)]), blobs))
+        got = dict(zip(keys, blobs))
         for p in load:
             self._part(p).load(got)
-        for (p, s), blob in zip(indices, blobs[len(ranges) - len(indices) :]):
+        for (p, s), blob in zip(indices, blobs[len(keys) :]):
             self._part(p).rasters.set_index(s, blob)
 
     # -- small fields

@@ -40,7 +40,7 @@ from rasterkit.store.format import (
 from rasterkit.store.location import Location
 from rasterkit.store.lock import StoreLock
 from rasterkit.store.verify import MANIFEST_KEY, build_manifest, manifest_entry, read_manifest
-from rasterkit.store.writer import _now, _write_root_attrs, add_record_arrays, group_meta
+from rasterkit.store.writer import add_record_arrays, group_meta, utc_now, write_root_attrs
 
 __all__ = ["upgrade_store"]
 
@@ -77,8 +77,8 @@ def upgrade_store(
             if progress is not None:
                 progress(k + 1, len(parts))
         attrs["format_version"] = FORMAT_VERSION
-        attrs["upgraded"] = {"from": FROM_VERSION, "at": _now()}
-        _write_root_attrs(loc, attrs)
+        attrs["upgraded"] = {"from": FROM_VERSION, "at": utc_now()}
+        write_root_attrs(loc, attrs)
     return {"parts": len(parts), "upgraded": done, "skipped": skipped}
 
 

@@ -76,7 +76,8 @@ def _rasterkit_version() -> str:
         return "0.1.0+source"
 
 
-def _now() -> str:
+def utc_now() -> str:
+    """The time now, UTC, ISO 8601 to the second (the stores' time attributes)."""
     return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
 
 
@@ -93,7 +94,7 @@ def group_meta(attrs: Mapping[str, Any]) -> bytes:
     return json.dumps({**doc, "node_type": "group"}, indent=2).encode()
 
 
-def _write_root_attrs(loc: Location, attrs: Mapping[str, Any]) -> None:
+def write_root_attrs(loc: Location, attrs: Mapping[str, Any]) -> None:
     """Replace the root group's attributes (only the coordinator calls this): one
     write of the root ``zarr.json``."""
     loc.write("zarr.json", group_meta(attrs))
@@ -167,8 +168,8 @@ class StoreWriter:
             sources = [s for s in self._attrs.get("sources", []) if s.get("part") != part_name]
             sources.append(source)
             self._attrs["sources"] = sorted(sources, key=lambda s: s["part"])
-        self._attrs["modified"] = _now()
-        _write_root_attrs(self._loc, self._attrs)
+        self._attrs["modified"] = utc_now()
+        write_root_attrs(self._loc, self._attrs)
 
     def finalize(self) -> dict[str, Any]:
         """Mark the conversion finished: totals and a ``finalized`` time in the root
@@ -186,8 +187,8 @@ class StoreWriter:
             "scenes": sum(p["scenes"] for p in parts),
         }
         self._attrs["totals"] = totals
-        self._attrs["finalized"] = _now()
-        _write_root_attrs(self._loc, self._attrs)
+        self._attrs["finalized"] = utc_now()
+        write_root_attrs(self._loc, self._attrs)
         _warn_duplicate_scenarios(self._loc.url)
         return dict(totals)
 
@@ -282,7 +283,7 @@ def create_store(
         "format_version": FORMAT_VERSION,
         "rasterkit_version": _rasterkit_version(),
         "zarr_version": zarr.__version__,
-        "created": _now(),
+        "created": utc_now(),
         "raster": spec,
         "channel_names": names,
         "raster_shape": shape,
@@ -295,7 +296,7 @@ def create_store(
         "options": _jsonable(dict(options or {}), "options"),
     }
     loc.write_many({f"{PARTS_GROUP}/zarr.json": group_meta({})})
-    _write_root_attrs(loc, attrs)
+    write_root_attrs(loc, attrs)
     return StoreWriter(loc, attrs)
 
 
@@ -377,9 +378,9 @@ def _resume(
     for key in _stale_parts(loc):
         loc.remove(key)
     _reconcile_parts(loc, attrs)
-    attrs["modified"] = _now()
+    attrs["modified"] = utc_now()
     attrs.pop("finalized", None)
-    _write_root_attrs(loc, attrs)
+    write_root_attrs(loc, attrs)
     return StoreWriter(loc, attrs)
 
 
@@ -657,14 +658,7 @@ class PartWriter:
         :mod:`rasterkit.store.verify`) is computed from these bytes and the shards'.
         """
         files: dict[str, Any] = {}
-        small = {
-            k: _concat(v, SCHEMA[k].item_shape(self._dims), SCHEMA[k].dtype)
-            for k, v in self._small.items()
-        }
-        scenes = {
-            k: _concat(v, SCHEMA[k].item_shape(self._dims), SCHEMA[k].dtype)
-            for k, v in self._scenes.items()
-        }
+        small, scenes = self._gathered(self._small), self._gathered(self._scenes)
         group = zarr.create_group(
             store=zarr.storage.MemoryStore(files),
             attributes={
@@ -672,7 +666,7 @@ class PartWriter:
                 "part": self.name,
                 "n_samples": self.n_samples,
                 "n_scenes": self.n_scenes,
-                "written": _now(),
+                "written": utc_now(),
                 "rasterkit_version": _rasterkit_version(),
                 "attrs": self._attrs,
             },
@@ -697,6 +691,13 @@ class PartWriter:
         entries = {k: manifest_entry(v.to_bytes()) for k, v in files.items() if k != "zarr.json"}
         group.attrs.update({MANIFEST_KEY: build_manifest({**self._shard_entries, **entries})})
         return {k: v.to_bytes() for k, v in files.items()}
+
+    def _gathered(self, batches: Mapping[str, list[np.ndarray]]) -> dict[str, np.ndarray]:
+        """Each field's appended batches as one array."""
+        return {
+            k: _concat(v, SCHEMA[k].item_shape(self._dims), SCHEMA[k].dtype)
+            for k, v in batches.items()
+        }
 
     def _rename_into_place(self) -> None:
         loc = self._loc
