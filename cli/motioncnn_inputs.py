@@ -26,6 +26,7 @@ from motioncnn_model.evaluate import Predictions
 from rasterkit.options import declared_options
 from rasterkit.presets import SpecOptions
 from rasterkit.reading import ConvertOptions
+from rasterkit.sample_index import SampleSource
 from rasterkit_cli.options import config_options, given_on_command_line
 
 __all__ = [
@@ -100,11 +101,15 @@ def convert_options(
     ``trained`` (a checkpoint's run options) where it has them, so that shards are drawn
     as the model was trained."""
     from rasterkit.errors import LayerError
+    from rasterkit.inputs import classify_inputs
     from rasterkit.presets import ParamSyntaxError
-    from rasterkit.shard_samples import is_store
 
     given = given_on_command_line(ctx, READ_FIELDS)
-    if all(is_store(p) for p in paths):
+    try:
+        stores = classify_inputs(paths).stores
+    except ValueError as exc:
+        raise click.UsageError(str(exc)) from None
+    if stores:
         if given:
             flags = {d.name: d.long_flag for d in declared_options(TrainConfig)}
             named = [flags[k] for k in READ_FIELDS if k in given]
@@ -141,11 +146,11 @@ def predictions_option(required: bool = True) -> Callable[[F], F]:
     )
 
 
-def open_store(paths: tuple[str, ...], options: ConvertOptions | None = None) -> Any:
+def open_store(paths: tuple[str, ...], options: ConvertOptions | None = None) -> SampleSource:
     """The store at ``paths`` (exactly one), or the samples of the TFRecord shards they
-    name, read with ``options`` (:func:`rasterkit.shard_samples.open_samples`): what
+    name, read with ``options`` (:func:`rasterkit.inputs.open_samples`): what
     reads like a store. A click error if they do not open."""
-    from rasterkit.shard_samples import open_samples
+    from rasterkit.inputs import open_samples
 
     try:
         samples = open_samples(list(paths), options)
@@ -170,7 +175,9 @@ def load_checkpoint_model(checkpoint: Path | None, device: str = "auto") -> Any:
     return model, config, dev
 
 
-def load_predictions(store: Any, predictions_path: Path | None, loaded: Any = None) -> Predictions:
+def load_predictions(
+    store: SampleSource, predictions_path: Path | None, loaded: Any = None
+) -> Predictions:
     """The predictions to work on: read from ``--predictions``, or made by running the
     checkpoint model ``loaded`` (:func:`load_checkpoint_model`) on ``store`` (the one
     place where the source is chosen)."""

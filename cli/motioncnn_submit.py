@@ -8,6 +8,7 @@ from typing import Any
 import click
 
 from motioncnn_model.evaluate import PredictionMismatchError
+from rasterkit.sample_index import SampleSource
 from rasterkit_cli.common import CONTEXT
 from rasterkit_cli.motioncnn_inputs import (
     convert_options,
@@ -29,7 +30,7 @@ def _split_authors(value: str) -> list[str]:
     return authors
 
 
-def _warn_unless_tracks_to_predict(store: Any, n_objects: int, n_scenarios: int) -> None:
+def _warn_unless_tracks_to_predict(store: SampleSource, n_objects: int, n_scenarios: int) -> None:
     """The challenge scores the tracks to predict (at most 8 a scenario): say so where the
     samples were selected otherwise (``--select all`` or ``objects_of_interest``)."""
     selection = (store.attrs.get("options") or {}).get("selection", "tracks_to_predict")

@@ -33,6 +33,7 @@ import numpy as np
 
 from motioncnn_model.files import file_kind
 from motioncnn_model.metrics import MetricsConfig, MotionMetricsAccumulator, format_table
+from rasterkit.sample_index import SampleSource
 
 __all__ = [
     "FUTURE_STEPS",
@@ -281,7 +282,7 @@ def _describe(keys: Iterable[tuple[str, int]]) -> str:
 
 
 def plan_evaluation(
-    store: Any, predictions: Predictions | Mapping[str, Any] | str | os.PathLike[str]
+    store: SampleSource, predictions: Predictions | Mapping[str, Any] | str | os.PathLike[str]
 ) -> EvaluationPlan:
     """Match predictions to the store's samples by ``(scenario_id, object_id)`` and group
     them by scenario (the layout :func:`evaluation_inputs` fills).
@@ -334,7 +335,7 @@ def plan_evaluation(
 
 
 def _inputs_for(
-    store: Any, preds: Predictions, plan: EvaluationPlan, rows: slice
+    store: SampleSource, preds: Predictions, plan: EvaluationPlan, rows: slice
 ) -> dict[str, np.ndarray]:
     scenes = plan.scenes[rows]
     pred_row = plan.prediction_row[rows]
@@ -372,7 +373,7 @@ def _inputs_for(
 
 
 def evaluation_inputs(
-    store: Any,
+    store: SampleSource,
     predictions: Predictions | Mapping[str, Any] | str | os.PathLike[str],
     *,
     plan: EvaluationPlan | None = None,
@@ -405,7 +406,7 @@ def evaluation_inputs(
 
 
 def iter_evaluation_inputs(
-    store: Any,
+    store: SampleSource,
     predictions: Predictions | Mapping[str, Any] | str | os.PathLike[str],
     batch_scenarios: int = DEFAULT_BATCH_SCENARIOS,
 ) -> Iterator[dict[str, np.ndarray]]:
@@ -420,7 +421,7 @@ def iter_evaluation_inputs(
 
 
 def evaluate(
-    store: Any,
+    store: SampleSource,
     predictions: Predictions | Mapping[str, Any] | str | os.PathLike[str],
     config: MetricsConfig | None = None,
     *,
@@ -441,7 +442,7 @@ def evaluate(
 
 
 def evaluation(
-    store: Any,
+    store: SampleSource,
     predictions: Predictions | Mapping[str, Any] | str | os.PathLike[str],
     config: MetricsConfig | None = None,
     *,

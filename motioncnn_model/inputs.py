@@ -2,7 +2,7 @@
 
 :func:`open_dataset` is the one place that tells the two apart (a directory with a
 ``zarr.json`` is a store, anything else names TFRecord shards: files, globs,
-directories of shards, fsspec URLs; :func:`rasterkit.shard_samples.is_store`) and
+directories of shards, fsspec URLs; :func:`rasterkit.inputs.classify_inputs`) and
 returns the matching :class:`~motioncnn_model.dataset.SampleDataset`: a
 :class:`~motioncnn_model.dataset.MotionDataset` over the stores, or a
 :class:`~motioncnn_model.shard_dataset.ShardDataset` whose samples the loader
@@ -18,9 +18,10 @@ from typing import Any
 
 from motioncnn_model.dataset import MotionDataset, SampleDataset
 from motioncnn_model.shard_dataset import ShardDataset
+from rasterkit.inputs import classify_inputs
 from rasterkit.reading import ConvertOptions
 from rasterkit.shard_index import ShardIndex
-from rasterkit.shard_samples import ShardSamples, is_store
+from rasterkit.shard_samples import ShardSamples
 from rasterkit.store import Store
 
 __all__ = ["InputLike", "open_dataset"]
@@ -54,13 +55,9 @@ def open_dataset(
         return inputs
     if isinstance(inputs, ShardSamples):
         return ShardDataset(inputs)
-    items = [inputs] if isinstance(inputs, (str, os.PathLike, Store)) else list(inputs)
-    stores = [p for p in items if isinstance(p, Store) or is_store(p)]
-    if len(stores) == len(items):
-        return MotionDataset(stores)
-    if stores:
-        shown = ", ".join(str(getattr(s, "url", s)) for s in stores)
-        raise ValueError(f"give stores or TFRecord shards, not both (stores: {shown})")
+    found = classify_inputs(inputs)
+    if found.stores:
+        return MotionDataset(found.items)
     return ShardDataset.open(
-        items, options, cache_dir=cache_dir, workers=workers, on_shard=on_shard
+        found.items, options, cache_dir=cache_dir, workers=workers, on_shard=on_shard
     )

@@ -25,6 +25,7 @@ from motioncnn_model.evaluate import Predictions, subsample_2hz
 from motioncnn_model.metrics import ObjectType
 from rasterkit import viz
 from rasterkit.frame import world_to_local
+from rasterkit.sample_index import SampleSource
 
 __all__ = [
     "GT_COLOUR",
@@ -233,7 +234,7 @@ def _matched_row(preds: Predictions, sample: Mapping[str, Any], index: int) -> i
 
 
 def sample_prediction_figure(
-    store: Any,
+    store: SampleSource,
     predictions: Predictions | Mapping[str, Any] | str | os.PathLike[str],
     index: int,
     *,
@@ -262,7 +263,7 @@ def sample_prediction_figure(
 
 
 def prediction_grid(
-    store: Any,
+    store: SampleSource,
     predictions: Predictions | Mapping[str, Any] | str | os.PathLike[str],
     indices: Sequence[int],
     *,
@@ -292,7 +293,7 @@ def prediction_grid(
 
 
 def render_predictions(
-    store: Any,
+    store: SampleSource,
     predictions: Predictions | Mapping[str, Any] | str | os.PathLike[str],
     indices: Sequence[int],
     path: str | os.PathLike[str],

@@ -451,11 +451,7 @@ def _is_output_error(exc: BaseException, store_url: str) -> bool:
     """Whether ``exc`` (a shard's failure) is an OS error on the store ``store_url``."""
     if not isinstance(exc, OSError) or exc.errno not in _OUTPUT_ERRNOS or not exc.filename:
         return False
-    name = os.fspath(exc.filename)
-    loc = Location(store_url)
-    if loc.local:
-        return os.path.abspath(name).startswith(loc.root)
-    return loc.root in str(name)
+    return Location(store_url).contains(exc.filename)
 
 
 def _stop_point(stop: StopRequest, output: str, shards: int) -> None:

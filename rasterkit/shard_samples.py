@@ -32,14 +32,15 @@ from rasterkit.frame import AgentFrame
 from rasterkit.presets import SpecOptions
 from rasterkit.rasterize import Rasterizer
 from rasterkit.reading import ConvertOptions, read_scene
+from rasterkit.sample_index import PartIndex
 from rasterkit.samples import sample_arrays, scene_arrays
 from rasterkit.scene import Scene
 from rasterkit.shard_index import ShardIndex, fingerprint, index_shards
 from rasterkit.store.format import N_AGENT_SLOTS, SCHEMA, SMALL_SAMPLE_FIELDS, part_name
 from rasterkit.womd.formats import ShardFormat
-from rasterkit.womd.tfrecord import is_url, open_source, read_record_at, resolve_inputs
+from rasterkit.womd.tfrecord import open_source, read_record_at, resolve_inputs
 
-__all__ = ["FrameAdjust", "ShardSamples", "is_store", "open_samples", "open_shards"]
+__all__ = ["FrameAdjust", "ShardSamples", "open_shards"]
 
 #: Moves the agent frames of some samples (global indices, their frames) -> new frames.
 FrameAdjust = Callable[[np.ndarray, list[AgentFrame]], list[AgentFrame]]
@@ -72,10 +73,11 @@ class ShardSamples:
         self.sources = [ix.source for ix in self.indexes]
         width = max(5, len(str(len(self.sources) - 1)))
         self.parts = [part_name(k, width) for k in range(len(self.sources))]
-        sizes = [ix.n_samples for ix in self.indexes]
-        scene_sizes = [ix.n_scenes for ix in self.indexes]
-        self._starts = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
-        self._scene_starts = np.concatenate([[0], np.cumsum(scene_sizes)]).astype(np.int64)
+        self._index = PartIndex(
+            self.parts,
+            [ix.n_samples for ix in self.indexes],
+            [ix.n_scenes for ix in self.indexes],
+        )
         spec = options.spec.to_dict()
         self._spec = spec
         g = options.spec.geometry
@@ -131,10 +133,10 @@ class ShardSamples:
     @property
     def n_scenes(self) -> int:
         """Scenes with samples, over all shards."""
-        return int(self._scene_starts[-1])
+        return self._index.n_scenes
 
     def __len__(self) -> int:
-        return int(self._starts[-1])
+        return self._index.n_samples
 
     def __repr__(self) -> str:
         return f"<rasterkit ShardSamples {self.url!r}: {len(self)} samples>"
@@ -173,34 +175,18 @@ class ShardSamples:
                 k: np.concatenate([ix.fields[k] for ix in self.indexes])
                 for k in SMALL_SAMPLE_FIELDS
             }
-            sizes = np.diff(self._starts)
-            out["part_index"] = np.repeat(np.arange(len(self.parts), dtype=np.int32), sizes)
-            offsets = np.repeat(self._scene_starts[:-1], sizes)
-            out["global_scene_index"] = offsets + out["scene_index"].astype(np.int64)
-            ids = np.concatenate([ix.scenario_id for ix in self.indexes])
-            out["scenario_id"] = ids[out["global_scene_index"]]
-            for k, ix in enumerate(self.indexes):  # views into the global arrays, not copies
-                a, b = int(self._starts[k]), int(self._starts[k + 1])
-                ix.fields = {name: out[name][a:b] for name in SMALL_SAMPLE_FIELDS}
+            ids = [ix.scenario_id for ix in self.indexes]
+            out.update(self._index.layout_fields(out["scene_index"], ids))
+            # The indexes' fields become views into the global arrays, not copies.
+            for ix, views in zip(self.indexes, self._index.part_views(out, SMALL_SAMPLE_FIELDS)):
+                ix.fields = views
             self._fields = out
         return self._fields
 
     def locate(self, index: int) -> tuple[str, int]:
         """(part name, index within the shard's samples) of sample ``index``."""
-        k, j = self._locate(self._norm(index))
+        k, j = self._index.locate(self._index.norm(index))
         return self.parts[k], j
-
-    def _norm(self, i: int) -> int:
-        i = int(i)
-        if i < 0:
-            i += len(self)
-        if not 0 <= i < len(self):
-            raise IndexError(f"sample index out of range for {len(self)} samples")
-        return i
-
-    def _locate(self, i: int) -> tuple[int, int]:
-        k = int(np.searchsorted(self._starts, i, side="right")) - 1
-        return k, i - int(self._starts[k])
 
     # -- records and scenes
 
@@ -295,8 +281,8 @@ class ShardSamples:
     # -- samples and scenes, as a store gives them
 
     def __getitem__(self, index: int) -> dict[str, Any]:
-        i = self._norm(index)
-        k, _ = self._locate(i)
+        i = self._index.norm(index)
+        k, _ = self._index.locate(i)
         raster = np.empty((1, *self.raster_shape), np.uint8)
         self.render([i], raster)
         f = self.sample_fields
@@ -314,41 +300,24 @@ class ShardSamples:
         """The raster (C, H, W) uint8 of sample ``index``, into ``out`` if given."""
         if out is None:
             out = np.empty(self.raster_shape, np.uint8)
-        self.render([self._norm(index)], out[None])
+        self.render([self._index.norm(index)], out[None])
         return out
 
     def get_scene(self, key: int | tuple[str, int]) -> dict[str, Any]:
         """One scene's ground truth, as ``Store.get_scene`` gives it: ``scenario_id``,
         ``gt_trajectory`` (A, 91, 7), ``gt_valid``, ``gt_object_id``, ``gt_object_type``,
         ``part``, ``scene_index``; ``key`` is a global scene index or (part, scene)."""
-        k, s = self._locate_scene(key)
+        k, s = self._index.locate_scene(key)
         ix = self.indexes[k]
         arrays = scene_arrays(self.scene(k, int(ix.scene_record[s])))
         out: dict[str, Any] = {name: arrays[name][0] for name in arrays}
         out["scenario_id"] = str(out["scenario_id"])
         return {**out, "part": self.parts[k], "scene_index": s}
 
-    def _locate_scene(self, key: int | tuple[str, int]) -> tuple[int, int]:
-        if isinstance(key, tuple):
-            name, s = key
-            if name not in self.parts:
-                raise KeyError(f"no part {name!r}")
-            k = self.parts.index(name)
-            n = self.indexes[k].n_scenes
-            s = int(s) + (n if int(s) < 0 else 0)
-            if not 0 <= s < n:
-                raise IndexError(f"scene {key[1]} out of range for part {name!r} ({n} scenes)")
-            return k, s
-        g = int(key) + (self.n_scenes if int(key) < 0 else 0)
-        if not 0 <= g < self.n_scenes:
-            raise IndexError(f"scene index out of range for {self.n_scenes} scenes")
-        k = int(np.searchsorted(self._scene_starts, g, side="right")) - 1
-        return k, g - int(self._scene_starts[k])
-
     def get_sample_scene(self, index: int) -> dict[str, Any]:
         """The ground-truth scene of sample ``index`` with its ``agent_slot`` and
         ``object_id`` added (as ``Store.get_sample_scene``)."""
-        i = self._norm(index)
+        i = self._index.norm(index)
         f = self.sample_fields
         scene = self.get_scene(int(f["global_scene_index"][i]))
         scene["agent_slot"] = int(f["agent_slot"][i])
@@ -401,38 +370,3 @@ def open_shards(
         sources, options, cache_dir=cache_dir, workers=workers, on_shard=on_shard
     )
     return ShardSamples(indexes, options)
-
-
-def is_store(path: str | os.PathLike[str]) -> bool:
-    """Whether ``path`` (a path or fsspec URL) is a rasterkit store (a directory with a
-    ``zarr.json``) rather than TFRecord shards (files, globs, directories of shards)."""
-    path = os.fspath(path)
-    if is_url(path):
-        import fsspec
-
-        try:
-            fs, root = fsspec.core.url_to_fs(path)
-            return bool(fs.isfile(root.rstrip("/") + "/zarr.json"))
-        except (OSError, ValueError, ImportError):
-            return False
-    return os.path.isfile(os.path.join(os.path.expanduser(path), "zarr.json"))
-
-
-def open_samples(
-    inputs: str | os.PathLike[str] | Sequence[str | os.PathLike[str]],
-    options: ConvertOptions | None = None,
-    **shard_kwargs: Any,
-) -> Any:
-    """One store (:func:`rasterkit.store.open_store`) or the TFRecord shards of
-    ``inputs`` (:func:`open_shards` with ``options`` and ``shard_kwargs``), whichever
-    they are (:func:`is_store`): what reads like a store. Several stores, or stores
-    mixed with shards, are a ValueError."""
-    items = [inputs] if isinstance(inputs, (str, os.PathLike)) else list(inputs)
-    stores = [os.fspath(p) for p in items if is_store(p)]
-    if not stores:
-        return open_shards(items, options, **shard_kwargs)
-    if len(items) > 1:
-        raise ValueError(f"give one store or TFRecord shards, not {', '.join(map(str, items))}")
-    from rasterkit.store import open_store
-
-    return open_store(stores[0])

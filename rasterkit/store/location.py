@@ -86,6 +86,16 @@ class Location(ABC):
         """A zarr store object rooted at the store."""
 
     @abstractmethod
+    def holds_other_files(self) -> bool:
+        """Whether the root is a directory with entries in it, which a new store must not
+        be written into. Object stores have no directories: always False there (a
+        prefix holds nothing until written, and no request is spent on asking)."""
+
+    @abstractmethod
+    def contains(self, name: str | os.PathLike[str]) -> bool:
+        """Whether the file ``name`` (as an ``OSError`` names it) lies under the root."""
+
+    @abstractmethod
     def exists(self, key: str) -> bool:
         """Whether ``key`` (a file or a directory) exists."""
 
@@ -147,6 +157,12 @@ class LocalLocation(Location):
 
     def zarr_store(self, read_only: bool = False) -> Any:
         return zarr.storage.LocalStore(self.root, read_only=read_only)
+
+    def holds_other_files(self) -> bool:
+        return os.path.isdir(self.root) and bool(os.listdir(self.root))
+
+    def contains(self, name: str | os.PathLike[str]) -> bool:
+        return os.path.abspath(os.fspath(name)).startswith(self.root)
 
     def exists(self, key: str) -> bool:
         return os.path.exists(self.path(key))
@@ -246,6 +262,12 @@ class FsspecLocation(Location):
 
     def zarr_store(self, read_only: bool = False) -> Any:
         return zarr.storage.FsspecStore.from_url(self.url, read_only=read_only)
+
+    def holds_other_files(self) -> bool:
+        return False
+
+    def contains(self, name: str | os.PathLike[str]) -> bool:
+        return self.root in os.fspath(name)
 
     def exists(self, key: str) -> bool:
         return bool(self.fs.exists(self.path(key)))

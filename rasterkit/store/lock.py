@@ -161,36 +161,122 @@ class StoreLockedError(StoreError):
         super().__init__(message)
 
 
-def _is_bucket_root(path: str) -> bool:
-    return "/" not in path.strip("/")
+class _LockFile:
+    """The lock's file, read and written the way its storage allows (see the module):
+    :class:`_LocalLockFile` on a local file system (it can be ``flock``-ed),
+    :class:`_FsspecLockFile` elsewhere. :func:`_lock_file` picks the one."""
+
+    @property
+    def can_flock(self) -> bool:
+        """Whether the kernel can hold this file's lock (``flock``)."""
+        return False
+
+    def __init__(self, path: str) -> None:
+        self.path = path
+
+    def read(self) -> bytes:
+        """The file's bytes; FileNotFoundError if there is none."""
+        raise NotImplementedError
+
+    def create(self, data: bytes) -> bool:
+        """Write ``data`` unless the file exists; whether it was written."""
+        raise NotImplementedError
+
+    def write(self, data: bytes) -> None:
+        """Replace the file's content with ``data``."""
+        raise NotImplementedError
+
+    def remove(self) -> None:
+        """Remove the file (FileNotFoundError if it is gone)."""
+        raise NotImplementedError
+
+
+class _LocalLockFile(_LockFile):
+    @property
+    def can_flock(self) -> bool:
+        return fcntl is not None
+
+    def read(self) -> bytes:
+        with open(self.path, "rb") as f:
+            return f.read()
+
+    def create(self, data: bytes) -> bool:
+        os.makedirs(os.path.dirname(self.path) or ".", exist_ok=True)
+        try:
+            fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        except FileExistsError:
+            return False
+        try:
+            os.write(fd, data)
+        finally:
+            os.close(fd)
+        return True
+
+    def write(self, data: bytes) -> None:
+        tmp = f"{self.path}.{uuid.uuid4().hex[:8]}.partial"
+        with open(tmp, "wb") as f:
+            f.write(data)
+        os.replace(tmp, self.path)
+
+    def remove(self) -> None:
+        os.remove(self.path)
+
+
+class _FsspecLockFile(_LockFile):
+    def __init__(self, path: str, fs: Any) -> None:
+        super().__init__(path)
+        self.fs = fs
+
+    def read(self) -> bytes:
+        return self.fs.cat_file(self.path)
+
+    def create(self, data: bytes) -> bool:
+        """Atomic where the file system creates exclusively (``mode="xb"``: memory, and
+        conditional writes on s3fs, gcsfs, adlfs); elsewhere "absent, then written". The
+        caller reads it back: a run whose token is not there lost a race (or an
+        exclusive create that was not one)."""
+        if self.fs.exists(self.path):
+            return False
+        try:
+            with self.fs.open(self.path, "xb") as f:
+                f.write(data)
+        except FileExistsError:
+            return False
+        except (NotImplementedError, ValueError, TypeError):  # no exclusive create here
+            self.fs.pipe_file(self.path, data)
+        return True
+
+    def write(self, data: bytes) -> None:
+        self.fs.pipe_file(self.path, data)
+
+    def remove(self) -> None:
+        self.fs.rm(self.path)
+
+
+def _lock_file(store_url: str | os.PathLike[str]) -> _LockFile:
+    """The lock file of the store at ``store_url``: beside the store (``OUTPUT.lock``),
+    or the key ``.rasterkit.lock`` inside a store at the root of a bucket."""
+    loc = Location(store_url)
+    if loc.local:
+        return _LocalLockFile(loc.root.rstrip(os.sep) + ".lock")
+    root = loc.root.rstrip("/")
+    at_bucket_root = "/" not in root.strip("/")
+    return _FsspecLockFile(f"{root}/.rasterkit.lock" if at_bucket_root else root + ".lock", loc.fs)
 
 
 def lock_path(store_url: str | os.PathLike[str]) -> str:
     """Where the lock of the store at ``store_url`` lives: a local path, or a path on
     the store's fsspec file system."""
-    loc = Location(store_url)
-    if loc.local:
-        return loc.root.rstrip(os.sep) + ".lock"
-    if _is_bucket_root(loc.root):
-        return f"{loc.root.rstrip('/')}/.rasterkit.lock"
-    return loc.root.rstrip("/") + ".lock"
+    return _lock_file(store_url).path
 
 
 def read_lock(store_url: str | os.PathLike[str]) -> LockInfo | None:
     """What the lock file of the store says; None if there is none. (On a local path, a
     file left by a run that was killed still reads; :class:`StoreLock` knows better.)"""
-    loc = Location(store_url)
-    path = lock_path(store_url)
     try:
-        data = _read_local(path) if loc.local else loc.fs.cat_file(path)
+        return LockInfo.parse(_lock_file(store_url).read())
     except FileNotFoundError:
         return None
-    return LockInfo.parse(data)
-
-
-def _read_local(path: str) -> bytes:
-    with open(path, "rb") as f:
-        return f.read()
 
 
 def _read_fd(fd: int) -> bytes:
@@ -228,10 +314,10 @@ class StoreLock:
     def __init__(self, store_url: str | os.PathLike[str], *, command: str | None = None):
         self.store = os.fspath(store_url)
         self.info = LockInfo.current(command)
-        self.path = lock_path(store_url)
+        self._file = _lock_file(store_url)
+        self.path = self._file.path
         self.taken_over: LockInfo | None = None
         self.kernel = False  # whether the kernel holds it (flock)
-        self._loc = Location(store_url)
         self._fd: int | None = None
         self._held = False
         self._stop_beat = threading.Event()
@@ -247,16 +333,13 @@ class StoreLock:
         """Take the lock (see the class)."""
         if self._held:
             return self
-        if self._loc.local:
+        try:
+            if not self._file.can_flock:
+                raise _NoFlock
             os.makedirs(os.path.dirname(self.path) or ".", exist_ok=True)
-            try:
-                if fcntl is None:
-                    raise _NoFlock
-                self._acquire_flock()
-            except _NoFlock:
-                self._acquire_exclusive(self._create_local, self._read_existing_local)
-        else:
-            self._acquire_exclusive(self._create_remote, self._read_existing_remote)
+            self._acquire_flock()
+        except _NoFlock:
+            self._acquire_exclusive()
         self._held = True
         if self.taken_over is not None:
             log.warning(
@@ -293,75 +376,31 @@ class StoreLock:
             self.kernel = True
             return
 
-    def _acquire_exclusive(self, create: Any, read_existing: Any) -> None:
-        """Create the lock file unless a live lock exists; a stale one is replaced."""
+    def _acquire_exclusive(self) -> None:
+        """Create the lock file unless a live lock exists; a stale one is replaced. The
+        file is read back after it is created: a run whose token is not there lost a
+        race."""
         for _ in range(3):
-            if create(self.info.to_bytes()):
+            if self._file.create(self.info.to_bytes()):
+                back = LockInfo.parse(self._file.read())
+                if back is None or back.token != self.info.token:  # another run wrote it
+                    raise StoreLockedError(self.store, back, self.path, kernel=False)
                 return
-            holder = read_existing()
+            holder = self._read_existing()
             if holder is not None and not holder.stale():
                 raise StoreLockedError(self.store, holder, self.path, kernel=False)
             self.taken_over = holder
             self._remove_file()
         raise StoreLockedError(self.store, None, self.path, kernel=False)
 
-    def _create_local(self, data: bytes) -> bool:
-        try:
-            fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
-        except FileExistsError:
-            return False
-        try:
-            os.write(fd, data)
-        finally:
-            os.close(fd)
-        return True
-
-    def _read_existing_local(self) -> LockInfo | None:
+    def _read_existing(self) -> LockInfo | None:
         with contextlib.suppress(FileNotFoundError):
-            return LockInfo.parse(_read_local(self.path))
+            return LockInfo.parse(self._file.read())
         return None
-
-    def _create_remote(self, data: bytes) -> bool:
-        """Create the lock file on an fsspec file system unless it exists. Atomic where
-        the file system creates exclusively (``mode="xb"``: memory, and conditional writes
-        on s3fs, gcsfs, adlfs); elsewhere "absent, then written". Either way it is read
-        back: a run whose token is not there lost a race (or an exclusive create that
-        was not one)."""
-        fs = self._loc.fs
-        if fs.exists(self.path):
-            return False
-        try:
-            with fs.open(self.path, "xb") as f:
-                f.write(data)
-        except FileExistsError:
-            return False
-        except (NotImplementedError, ValueError, TypeError):  # no exclusive create here
-            fs.pipe_file(self.path, data)
-        back = LockInfo.parse(fs.cat_file(self.path))
-        if back is None or back.token != self.info.token:  # another run wrote it meanwhile
-            raise StoreLockedError(self.store, back, self.path, kernel=False)
-        return True
-
-    def _read_existing_remote(self) -> LockInfo | None:
-        with contextlib.suppress(FileNotFoundError):
-            return LockInfo.parse(self._loc.fs.cat_file(self.path))
-        return None
-
-    def _write_file(self, data: bytes) -> None:
-        if self._loc.local:
-            tmp = f"{self.path}.{uuid.uuid4().hex[:8]}.partial"
-            with open(tmp, "wb") as f:
-                f.write(data)
-            os.replace(tmp, self.path)
-        else:
-            self._loc.fs.pipe_file(self.path, data)
 
     def _remove_file(self) -> None:
         with contextlib.suppress(FileNotFoundError):
-            if self._loc.local:
-                os.remove(self.path)
-            else:
-                self._loc.fs.rm(self.path)
+            self._file.remove()
 
     def _start_heartbeat(self) -> None:
         self._stop_beat.clear()
@@ -374,14 +413,13 @@ class StoreLock:
         """Rewrite the lock every :data:`HEARTBEAT_SECONDS` while it is held."""
         while not self._stop_beat.wait(HEARTBEAT_SECONDS):
             try:
-                self._write_file(replace(self.info, refreshed=_iso(_now())).to_bytes())
+                self._file.write(replace(self.info, refreshed=_iso(_now())).to_bytes())
             except OSError as exc:
                 log.warning("%s: could not refresh the lock %s: %s", self.store, self.path, exc)
 
     def _still_ours(self) -> bool:
-        read = self._read_existing_local if self._loc.local else self._read_existing_remote
         try:
-            holder = read()
+            holder = self._read_existing()
         except OSError:
             return False
         return holder is not None and holder.token == self.info.token

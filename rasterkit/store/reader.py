@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from rasterkit.errors import StoreError
+from rasterkit.sample_index import PartIndex
 from rasterkit.store.checks import open_parts
 from rasterkit.store.format import (
     DEFAULT_SHARD_SAMPLES,
@@ -72,12 +73,13 @@ class Store:
     def _init(self, parts: list[PartInfo], fast: bool) -> None:
         self._parts = parts
         self._fast = fast
-        self._part_index = {p.name: k for k, p in enumerate(parts)}
-        sizes = np.array([p.n_samples for p in parts], dtype=np.int64)
-        scene_sizes = np.array([p.n_scenes for p in parts], dtype=np.int64)
-        self._starts = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
-        self._scene_starts = np.concatenate([[0], np.cumsum(scene_sizes)]).astype(np.int64)
-        self._len = int(self._starts[-1])
+        self._index = PartIndex(
+            [p.name for p in parts],
+            [p.n_samples for p in parts],
+            [p.n_scenes for p in parts],
+            noun="a store",
+        )
+        self._len = self._index.n_samples
         self._shape = self.raster_shape
         shard = int(self._attrs.get("shard_samples", DEFAULT_SHARD_SAMPLES))
         self._dim_map = self._dims()
@@ -169,7 +171,7 @@ class Store:
     @property
     def n_scenes(self) -> int:
         """Number of scenes over all parts."""
-        return int(self._scene_starts[-1])
+        return self._index.n_scenes
 
     def __len__(self) -> int:
         return self._len
@@ -184,7 +186,7 @@ class Store:
     def part_attrs(self, part: str) -> dict[str, Any]:
         """The attributes of committed part ``part``: ``attrs`` (what the writer passed),
         ``n_samples``, ``n_scenes``, ``written``, ``complete``."""
-        if part not in self._part_index:
+        if part not in self._index.position:
             raise KeyError(f"no committed part {part!r}")
         meta = self._loc.read_json(part_meta_key(part))
         return dict(meta.get("attributes") or {})
@@ -208,22 +210,10 @@ class Store:
 
     # -- indexing helpers
 
-    def _norm(self, i: int) -> int:
-        i = int(i)
-        if i < 0:
-            i += self._len
-        if not 0 <= i < self._len:
-            raise IndexError(f"sample index out of range for a store of {self._len} samples")
-        return i
-
     def locate(self, index: int) -> tuple[str, int]:
         """(part name, index within the part) of sample ``index``."""
-        p, j = self._locate(self._norm(index))
+        p, j = self._index.locate(self._index.norm(index))
         return self._parts[p].name, j
-
-    def _locate(self, i: int) -> tuple[int, int]:
-        p = int(np.searchsorted(self._starts, i, side="right")) - 1
-        return p, i - int(self._starts[p])
 
     def _part(self, p: int) -> PartReader:
         """The reader of part number ``p`` (made on first use in this process)."""
@@ -274,17 +264,11 @@ class Store:
                 shape = spec.item_shape(self._dims())
                 arrays = [f[k] for f in per_part]
                 out[k] = np.concatenate(arrays) if arrays else np.zeros((0, *shape), spec.dtype)
-            sizes = np.diff(self._starts)
-            out["part_index"] = np.repeat(np.arange(len(self._parts), dtype=np.int32), sizes)
-            offsets = np.repeat(self._scene_starts[:-1], sizes)
-            out["global_scene_index"] = offsets + out["scene_index"].astype(np.int64)
             ids = [self._part(p).scenes()["scenario_id"] for p in range(len(self._parts))]
-            all_ids = np.concatenate(ids) if ids else np.zeros((0,), dtype="U1")
-            out["scenario_id"] = all_ids[out["global_scene_index"]]
+            out.update(self._index.layout_fields(out["scene_index"], ids))
             # Part caches become views into the global arrays (no double memory).
-            for p in range(len(self._parts)):
-                a, b = int(self._starts[p]), int(self._starts[p + 1])
-                self._part(p).share_fields({k: out[k][a:b] for k in SMALL_SAMPLE_FIELDS})
+            for p, views in enumerate(self._index.part_views(out, SMALL_SAMPLE_FIELDS)):
+                self._part(p).share_fields(views)
             self._sample_fields = out
         return self._sample_fields
 
@@ -318,7 +302,7 @@ class Store:
         given. Their bytes are read at once (:meth:`read_chunks`)."""
         if out is None:
             out = np.empty((len(indices), *self.raster_shape), dtype=np.uint8)
-        self._decode([self._locate(self._norm(i)) for i in indices], out)
+        self._decode([self._index.locate(self._index.norm(i)) for i in indices], out)
         return out
 
     def _decode(
@@ -341,7 +325,7 @@ class Store:
         chunk, each step in one batch (local: positional reads; fsspec: one
         concurrent ``cat_ranges``): a batch costs one round trip, two while its shard
         indices are being learnt."""
-        return self._read_chunks([self._locate(self._norm(i)) for i in indices])
+        return self._read_chunks([self._index.locate(self._index.norm(i)) for i in indices])
 
     def _read_chunks(
         self, located: Sequence[tuple[int, int]], load: bool = False
@@ -387,8 +371,8 @@ class Store:
     def __getitem__(self, index: int) -> dict[str, Any]:
         if isinstance(index, slice):
             raise TypeError("use get_batch(range(...)) for several samples")
-        i = self._norm(index)
-        p, j = self._locate(i)
+        i = self._index.norm(index)
+        p, j = self._index.locate(i)
         part = self._part(p)
         raster = np.empty(self._shape, dtype=np.uint8)
         self._decode([(p, j)], raster[None], load=True)  # with the part's first read
@@ -400,7 +384,7 @@ class Store:
         scene_index = int(out["scene_index"])
         out["scenario_id"] = str(part.scenes()["scenario_id"][scene_index])
         out["part"] = self._parts[p].name
-        out["global_scene_index"] = int(self._scene_starts[p]) + scene_index
+        out["global_scene_index"] = self._index.global_scene(p, scene_index)
         out["index"] = i
         return out
 
@@ -408,11 +392,10 @@ class Store:
         """Several samples stacked: ``raster`` (B, C, H, W) and every field of
         ``store[i]`` as an array with a leading batch axis (strings as str arrays)."""
         self._check_pid()
-        idx = np.array([self._norm(i) for i in indices], dtype=np.int64)
+        idx = np.array([self._index.norm(i) for i in indices], dtype=np.int64)
         b = idx.shape[0]
         raster = np.empty((b, *self.raster_shape), dtype=np.uint8)
-        part_of = np.searchsorted(self._starts, idx, side="right") - 1
-        local = idx - self._starts[part_of]
+        part_of, local = self._index.locate_many(idx)
         self._decode(list(zip(part_of.tolist(), local.tolist())), raster, load=True)
         per_field: dict[str, list[np.ndarray]] = {k: [] for k in SMALL_SAMPLE_FIELDS}
         order = []
@@ -440,7 +423,7 @@ class Store:
         names = np.array([p.name for p in self._parts] or [""], dtype=str)
         out["part"] = names[part_of] if b else np.zeros((0,), dtype="U1")
         out["global_scene_index"] = (
-            self._scene_starts[part_of] + out["scene_index"].astype(np.int64)
+            self._index.scene_starts[part_of] + out["scene_index"].astype(np.int64)
             if b
             else np.zeros((0,), np.int64)
         )
@@ -455,7 +438,7 @@ class Store:
         ``part`` and ``scene_index``. ``key`` is a global scene index (negative
         counts from the end) or ``(part name, scene index in the part)``."""
         self._check_pid()
-        p, s = self._locate_scene(key)
+        p, s = self._index.locate_scene(key)
         small = self._part(p).scenes()
         block = self._scene_block(p, s // SCENE_CHUNK)
         k = s % SCENE_CHUNK
@@ -469,34 +452,11 @@ class Store:
             "scene_index": s,
         }
 
-    def _locate_scene(self, key: int | tuple[str, int]) -> tuple[int, int]:
-        """(part number, scene index within the part) of a :meth:`get_scene` key."""
-        if isinstance(key, tuple):
-            name, s = key
-            if name not in self._part_index:
-                raise KeyError(f"no committed part {name!r}")
-            p = self._part_index[name]
-            s = int(s)
-            n = self._parts[p].n_scenes
-            if s < 0:
-                s += n
-            if not 0 <= s < n:
-                raise IndexError(f"scene {key[1]} out of range for part {name!r} ({n} scenes)")
-            return p, s
-        g = int(key)
-        total = self.n_scenes
-        if g < 0:
-            g += total
-        if not 0 <= g < total:
-            raise IndexError(f"scene index out of range for a store of {total} scenes")
-        p = int(np.searchsorted(self._scene_starts, g, side="right")) - 1
-        return p, g - int(self._scene_starts[p])
-
     def get_sample_scene(self, index: int) -> dict[str, Any]:
         """The ground-truth scene of sample ``index`` (see :meth:`get_scene`), with the
         sample's ``agent_slot`` and ``object_id`` added."""
         self._check_pid()
-        p, j = self._locate(self._norm(index))
+        p, j = self._index.locate(self._index.norm(index))
         fields = self._part(p).fields()
         scene = self.get_scene((self._parts[p].name, int(fields["scene_index"][j])))
         scene["agent_slot"] = int(fields["agent_slot"][j])

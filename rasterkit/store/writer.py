@@ -275,7 +275,7 @@ def create_store(
         )
     if overwrite:
         _remove_existing(loc)
-    elif loc.local and os.path.isdir(loc.root) and os.listdir(loc.root):
+    elif loc.holds_other_files():
         raise StoreError(f"{loc.url} is a non-empty directory that is not a rasterkit store")
 
     attrs = {
@@ -349,7 +349,7 @@ def _remove_existing(loc: Location) -> None:
                     f"refusing to overwrite {loc.url}: it is not a rasterkit store ({exc})"
                 ) from None
         loc.remove("")
-    elif loc.local and os.path.isdir(loc.root) and os.listdir(loc.root):
+    elif loc.holds_other_files():
         raise StoreError(f"refusing to overwrite {loc.url}: non-empty and not a rasterkit store")
 
 
