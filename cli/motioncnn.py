@@ -205,7 +205,7 @@ def predict(
     from motioncnn_model.checkpoint import load_model
     from motioncnn_model.loader import resolve_device
     from motioncnn_model.predict import predict as run_predict
-    from motioncnn_model.predict import save_predictions
+    from motioncnn_model.predictions import save_predictions
 
     try:
         dev = resolve_device(device)

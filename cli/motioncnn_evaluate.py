@@ -9,7 +9,8 @@ from typing import Any
 
 import click
 
-from motioncnn_model.evaluate import PredictionMismatchError, evaluation, report_table, save_report
+from motioncnn_model.evaluate import evaluation, report_table, save_report
+from motioncnn_model.predictions import PredictionMismatchError
 from rasterkit_cli.common import CONTEXT
 from rasterkit_cli.motioncnn_inputs import (
     checkpoint_shard_options,

@@ -22,7 +22,7 @@ from typing import Any, TypeVar
 import click
 
 from motioncnn_model.config import TrainConfig
-from motioncnn_model.evaluate import Predictions
+from motioncnn_model.predictions import Predictions
 from rasterkit.options import declared_options
 from rasterkit.presets import SpecOptions
 from rasterkit.reading import ConvertOptions

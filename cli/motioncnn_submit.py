@@ -7,7 +7,7 @@ from typing import Any
 
 import click
 
-from motioncnn_model.evaluate import PredictionMismatchError
+from motioncnn_model.predictions import PredictionMismatchError
 from rasterkit.sample_index import SampleSource
 from rasterkit_cli.common import CONTEXT
 from rasterkit_cli.motioncnn_inputs import (

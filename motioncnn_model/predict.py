@@ -22,42 +22,28 @@ inverse of the store's ``local = R(-yaw) (world - c)``, computed in float64, wit
 batch's own frame (``current_xy``, ``yaw``): the stored one, or the moved frame where
 ``augment`` turns and shifts the frames (test-time augmentation of shard input), whose
 predictions are so mapped back to the world.
-``motioncnn predict`` writes these arrays to one ``.npz`` file (``numpy.load``).
+``motioncnn predict`` writes these arrays to one ``.npz`` file
+(:func:`motioncnn_model.predictions.save_predictions`).
 """
 
 from __future__ import annotations
 
-import os
 from collections.abc import Sequence
-from typing import Any
 
 import numpy as np
 import torch
 
 from motioncnn_model.augment import FrameAugment
-from motioncnn_model.evaluate import refuse_duplicate_samples
-from motioncnn_model.files import atomic_write
 from motioncnn_model.inputs import InputLike, open_dataset
 from motioncnn_model.loader import BatchLoader, resolve_device
+from motioncnn_model.predictions import refuse_duplicate_samples
 from motioncnn_model.sampler import EpochBatchSampler
 from rasterkit.frame import local_to_world
 from rasterkit.reading import ConvertOptions
 
 #: ``local_to_world`` lives in :mod:`rasterkit.frame`; it is here too, where predictions
 #: are made world coordinates.
-__all__ = ["PREDICTION_KEYS", "local_to_world", "predict", "save_predictions"]
-
-PREDICTION_KEYS = (
-    "confidences",
-    "trajectories",
-    "trajectories_world",
-    "object_id",
-    "scenario_id",
-    "agent_type",
-    "current_xy",
-    "yaw",
-    "index",
-)
+__all__ = ["local_to_world", "predict"]
 
 
 def check_inputs_match(model: torch.nn.Module, channel_names: Sequence[str]) -> None:
@@ -164,11 +150,3 @@ def predict(
         "yaw": yaw,
         "index": gidx,
     }
-
-
-def save_predictions(preds: dict[str, Any], path: str | os.PathLike[str]) -> None:
-    """Write ``preds`` to ``path`` (``.npz``) atomically and durably."""
-    path = os.fspath(path)
-    if not path.endswith(".npz"):
-        raise ValueError("predictions are written as .npz (the path must end in .npz)")
-    atomic_write(path, lambda f: np.savez(f, **{k: np.asarray(v) for k, v in preds.items()}))

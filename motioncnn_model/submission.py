@@ -51,7 +51,7 @@ import numpy as np
 from google.protobuf import descriptor_pb2, descriptor_pool
 from google.protobuf.message import Message
 
-from motioncnn_model.evaluate import Predictions, subsample_2hz
+from motioncnn_model.predictions import Predictions, subsample_2hz
 from rasterkit.womd.example_pb import message_class
 
 __all__ = [

@@ -21,8 +21,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from motioncnn_model.evaluate import Predictions, subsample_2hz
 from motioncnn_model.metrics import ObjectType
+from motioncnn_model.predictions import Predictions, subsample_2hz
 from rasterkit import viz
 from rasterkit.frame import world_to_local
 from rasterkit.sample_index import SampleSource

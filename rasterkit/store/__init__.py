@@ -28,19 +28,21 @@ Modules, one concern each:
   encoder, decoder, decoded size of a chunk, by name).
 * :mod:`~rasterkit.store.location`: where a store lives (a local directory or an
   fsspec URL) and the file operations on it.
-* :mod:`~rasterkit.store.writer`: :func:`create_store` (the coordinator) makes the
-  root group, or resumes a store, and returns a :class:`StoreWriter`; workers call
-  :func:`write_part` (or :class:`PartWriter` to stream a large part shard by shard)
-  with the store's URL; the coordinator then calls :meth:`StoreWriter.record_part`
-  and finally :meth:`StoreWriter.finalize`.
+* :mod:`~rasterkit.store.writer`: the coordinator: :func:`create_store` makes the
+  root group, or resumes a store, and returns a :class:`StoreWriter`, which records
+  each committed part (:meth:`StoreWriter.record_part`) and finally
+  :meth:`StoreWriter.finalize`-s the store.
+* :mod:`~rasterkit.store.part_writer`: the workers: :func:`write_part` (or
+  :class:`PartWriter`, to stream a large part shard by shard) writes and commits one
+  part given the store's URL.
 * :mod:`~rasterkit.store.reader`: :func:`open_store` returns a :class:`Store`, a
   random-access sequence of sample dicts; :meth:`Store.compressed_rasters` hands
   loaders the rasters as stored (:class:`CompressedRasters`).
 * :mod:`~rasterkit.store.parts`: the reader's per-part handle (small fields, ground
   truth, rasters, shard index cache, file descriptors) and batched byte-range reads.
-* :mod:`~rasterkit.store.shards`: the hand-written decoder of the zarr v3 sharded
+* :mod:`~rasterkit.store.chunks`: the hand-written decoder of the zarr v3 sharded
   raster arrays, which reads one sample without zarr indexing.
-* :mod:`~rasterkit.store.checks`: what open and a part's first read check (the
+* :mod:`~rasterkit.store.open_checks`: what open and a part's first read check (the
   recorded parts against one listing, each part's commit marker against the root's
   counts), raising :class:`DamagedStoreError`.
 * :mod:`~rasterkit.store.verify`: the per-part manifest (size and crc32c of every
@@ -49,7 +51,6 @@ Modules, one concern each:
   place.
 """
 
-from rasterkit.store.checks import DamagedStoreError, UnfinalizedStoreWarning
 from rasterkit.store.format import (
     COMPLETE_KEY,
     DEFAULT_RASTER_CODEC,
@@ -64,15 +65,11 @@ from rasterkit.store.format import (
     part_name,
     validate_fields,
 )
+from rasterkit.store.open_checks import DamagedStoreError, UnfinalizedStoreWarning
+from rasterkit.store.part_writer import PartWriter, write_part
 from rasterkit.store.reader import CompressedRasters, Store, open_store
 from rasterkit.store.verify import VerifyReport, verify_store
-from rasterkit.store.writer import (
-    DuplicateScenarioWarning,
-    PartWriter,
-    StoreWriter,
-    create_store,
-    write_part,
-)
+from rasterkit.store.writer import DuplicateScenarioWarning, StoreWriter, create_store
 
 __all__ = [
     "COMPLETE_KEY",

@@ -4,13 +4,13 @@
 keeps: the part's small per-sample and per-scene fields (two record objects, fetched
 together with the commit marker on first use, in one batch for many parts), the
 sharded ground truth (through zarr) and its :class:`PartRasters`, which reads rasters
-straight from the shard files with the direct decoder (:mod:`rasterkit.store.shards`),
+straight from the shard files with the direct decoder (:mod:`rasterkit.store.chunks`),
 caching parsed shard indices; local reads go through the store-wide
 :class:`OpenFiles` cache of file descriptors, fsspec reads through batched
 ``cat_ranges``. Handles belong to one process; the reader makes new ones after a fork.
 
 Whatever is missing, other than the root recorded, or does not decode raises
-:class:`~rasterkit.store.checks.DamagedStoreError` naming the part, the array and,
+:class:`~rasterkit.store.open_checks.DamagedStoreError` naming the part, the array and,
 for rasters, the shard: reads never return zarr's fill value for a lost chunk.
 """
 
@@ -27,7 +27,7 @@ import numpy as np
 import zarr
 
 from rasterkit.errors import StoreError
-from rasterkit.store.checks import DamagedStoreError, check_marker, chunk_keys, lost_files
+from rasterkit.store.chunks import ShardedRaster
 from rasterkit.store.format import (
     MAX_U64,
     PART_ARRAYS,
@@ -41,7 +41,7 @@ from rasterkit.store.format import (
     unpack_records,
 )
 from rasterkit.store.location import Location, Range
-from rasterkit.store.shards import ShardedRaster
+from rasterkit.store.open_checks import DamagedStoreError, check_marker, chunk_keys, lost_files
 
 __all__ = ["OpenFiles", "PartRasters", "PartReader"]
 

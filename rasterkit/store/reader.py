@@ -6,8 +6,8 @@ the direct shard decoder, or zarr). Loaders that move compressed rasters between
 processes and decode them elsewhere use :meth:`Store.compressed_rasters`.
 
 Opening checks the committed parts against the root attributes and each part checks
-its files before its first read (:mod:`rasterkit.store.checks`): a damaged store
-raises :class:`~rasterkit.store.checks.DamagedStoreError` instead of reading as a
+its files before its first read (:mod:`rasterkit.store.open_checks`): a damaged store
+raises :class:`~rasterkit.store.open_checks.DamagedStoreError` instead of reading as a
 smaller one or returning fill values.
 """
 
@@ -23,7 +23,6 @@ import numpy as np
 
 from rasterkit.errors import StoreError
 from rasterkit.sample_index import PartIndex
-from rasterkit.store.checks import open_parts
 from rasterkit.store.format import (
     DEFAULT_SHARD_SAMPLES,
     N_AGENT_SLOTS,
@@ -36,6 +35,7 @@ from rasterkit.store.format import (
     read_root_attrs,
 )
 from rasterkit.store.location import Location, whole
+from rasterkit.store.open_checks import open_parts
 from rasterkit.store.parts import OpenFiles, PartReader
 
 __all__ = ["CompressedRasters", "Store", "open_store"]
@@ -530,9 +530,9 @@ def open_store(path_or_url: str | os.PathLike[str], *, fast: bool = True) -> Sto
     Only committed parts are visible. A finalized store whose committed parts differ
     from the ``parts`` its root attributes recorded (a part missing, unrecorded or of
     other counts) or whose ``totals`` disagree raises
-    :class:`~rasterkit.store.checks.DamagedStoreError` naming the parts and the
+    :class:`~rasterkit.store.open_checks.DamagedStoreError` naming the parts and the
     repair; a store not finalized yet opens with its committed parts and an
-    :class:`~rasterkit.store.checks.UnfinalizedStoreWarning`. A part whose files are
+    :class:`~rasterkit.store.open_checks.UnfinalizedStoreWarning`. A part whose files are
     missing, or that does not decode, raises ``DamagedStoreError`` when it is read.
     ``fast=False`` reads rasters through zarr indexing instead of the direct shard
     decoder (for comparison).

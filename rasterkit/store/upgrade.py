@@ -39,8 +39,9 @@ from rasterkit.store.format import (
 )
 from rasterkit.store.location import Location
 from rasterkit.store.lock import StoreLock
+from rasterkit.store.part_writer import add_record_arrays, group_meta, utc_now
 from rasterkit.store.verify import MANIFEST_KEY, build_manifest, manifest_entry, read_manifest
-from rasterkit.store.writer import add_record_arrays, group_meta, utc_now, write_root_attrs
+from rasterkit.store.writer import write_root_attrs
 
 __all__ = ["upgrade_store"]
 

@@ -13,7 +13,7 @@ Keys are relative to the part's directory, values ``"<size in bytes> <crc32c as 
 lowercase hex digits>"`` (the Castagnoli CRC that zarr's ``crc32c`` codec uses). One
 string per file keeps the part's ``zarr.json`` small (a part's first read parses
 it). The part's own ``zarr.json`` cannot list itself: its content is checked by the
-commit rule and the first-read check instead (:mod:`rasterkit.store.checks`).
+commit rule and the first-read check instead (:mod:`rasterkit.store.open_checks`).
 
 **Verify.** :func:`verify_store` compares the committed parts on storage with the
 root attributes, then reads every file of every committed part: present, of the
@@ -31,15 +31,6 @@ from typing import Any
 import google_crc32c
 
 from rasterkit.errors import StoreError
-from rasterkit.store.checks import (
-    compare_parts,
-    counted,
-    expected_files,
-    is_temporary,
-    part_state,
-    recorded_parts,
-    stray_entries,
-)
 from rasterkit.store.format import (
     COMPLETE_KEY,
     DEFAULT_SHARD_SAMPLES,
@@ -51,6 +42,15 @@ from rasterkit.store.format import (
     read_root_attrs,
 )
 from rasterkit.store.location import Location
+from rasterkit.store.open_checks import (
+    compare_parts,
+    counted,
+    expected_files,
+    is_temporary,
+    part_state,
+    recorded_parts,
+    stray_entries,
+)
 
 __all__ = [
     "CHECKSUM",

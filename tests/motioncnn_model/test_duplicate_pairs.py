@@ -14,9 +14,9 @@ from rasterkit.womd import iter_records, write_example_dataset, write_records
 
 torch = pytest.importorskip("torch")
 
-from motioncnn_model.evaluate import PredictionMismatchError  # noqa: E402
 from motioncnn_model.model import MotionCNN  # noqa: E402
 from motioncnn_model.predict import predict  # noqa: E402
+from motioncnn_model.predictions import PredictionMismatchError  # noqa: E402
 from motioncnn_model.submission import build_submission  # noqa: E402
 
 

@@ -13,8 +13,6 @@ import pytest
 from click.testing import CliRunner
 
 from motioncnn_model.evaluate import (
-    PredictionMismatchError,
-    Predictions,
     evaluate,
     evaluation_inputs,
     iter_evaluation_inputs,
@@ -22,9 +20,9 @@ from motioncnn_model.evaluate import (
     plan_evaluation,
     report_table,
     save_report,
-    subsample_2hz,
 )
 from motioncnn_model.metrics import REPORTED_OBJECT_TYPES, MetricsConfig, motion_metrics
+from motioncnn_model.predictions import PredictionMismatchError, Predictions, subsample_2hz
 from rasterkit_cli.motioncnn_evaluate import evaluate_command
 
 STEPS = [sc.measurement_step for sc in MetricsConfig().step_configurations]

@@ -12,7 +12,8 @@ torch = pytest.importorskip("torch")
 
 
 from motioncnn_model.model import MotionCNN  # noqa: E402
-from motioncnn_model.predict import PREDICTION_KEYS, predict, save_predictions  # noqa: E402
+from motioncnn_model.predict import predict  # noqa: E402
+from motioncnn_model.predictions import PREDICTION_KEYS, save_predictions  # noqa: E402
 from rasterkit.frame import local_to_world  # noqa: E402
 from rasterkit.store import open_store  # noqa: E402
 

@@ -11,7 +11,7 @@ from click.testing import CliRunner
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory, text_format
 
 from motioncnn_model import submission as sub
-from motioncnn_model.evaluate import subsample_2hz
+from motioncnn_model.predictions import subsample_2hz
 from rasterkit_cli.motioncnn_submit import submit_command
 
 # An independent copy of motion_submission.proto's schema (waymo-open-dataset 1.6.7), as a

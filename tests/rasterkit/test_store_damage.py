@@ -26,9 +26,9 @@ from click.testing import CliRunner, Result
 from rasterkit import store as rks
 from rasterkit.errors import StoreError
 from rasterkit.store import DamagedStoreError, UnfinalizedStoreWarning, verify_store
-from rasterkit.store.checks import chunk_keys, expected_files
 from rasterkit.store.format import PART_ARRAYS, PartInfo
 from rasterkit.store.location import Location
+from rasterkit.store.open_checks import chunk_keys, expected_files
 from rasterkit.store.verify import MANIFEST_KEY, manifest_entry
 from rasterkit_cli.rasterkit import main as cli
 

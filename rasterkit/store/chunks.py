@@ -1,13 +1,14 @@
-"""A hand-written decoder of zarr v3 sharded raster arrays.
+"""Raster chunks in zarr shard files: where each lies, and decoding it.
 
-zarr indexing costs several times the decompression when a reader wants one sample
-of a shard. :class:`ShardedRaster` takes a raster array's ``zarr.json`` (the reader
-derives it from the root attributes: :func:`rasterkit.store.format.raster_meta`) and
-knows where each sample's inner chunk lies in its shard file and decodes it with
-numcodecs straight into the caller's buffer, after checking that the chunk's header
-states the raster's size. It does no I/O itself: the reader
-(:mod:`rasterkit.store.parts`) fetches the bytes. A layout it does not handle raises
-:class:`Unsupported` (see docs/store-format.md, "Reading").
+"Shard" here is zarr's (one file of many chunks, the sharding codec); the TFRecord
+shards a conversion reads are another thing. zarr indexing costs several times the
+decompression when a reader wants one sample of a shard. :class:`ShardedRaster` takes a
+raster array's ``zarr.json`` (the reader derives it from the root attributes:
+:func:`rasterkit.store.format.raster_meta`) and knows where each sample's inner chunk
+lies in its shard file and decodes it with numcodecs straight into the caller's buffer,
+after checking that the chunk's header states the raster's size. It does no I/O itself:
+the reader (:mod:`rasterkit.store.parts`) fetches the bytes. A layout it does not handle
+raises :class:`Unsupported` (see docs/store-format.md, "Reading").
 """
 
 from __future__ import annotations
