@@ -65,7 +65,6 @@ from motioncnn_model.transport import (
     SharedRing,
     WorkerSource,
     WorkItems,
-    _unpack_torch,  # noqa: F401 - re-exported for the tests of the GPU path
     pack_masks,
     unpack_masks,
 )

@@ -29,7 +29,7 @@ from motioncnn_model.dataset import RasterSource
 from motioncnn_model.sampler import EpochBatchSampler
 from rasterkit.errors import RasterkitError
 
-__all__ = ["SharedRing", "WorkItems", "WorkerSource", "pack_masks", "unpack_masks"]
+__all__ = ["SharedRing", "WorkItems", "WorkerSource", "pack_masks", "unpack_masks", "unpack_masks_torch"]
 
 
 def pack_masks(raster: np.ndarray, scratch: np.ndarray | None = None) -> dict[str, Any]:
@@ -78,10 +78,10 @@ def unpack_masks(
             np.negative(u, out=u)  # 1 -> 255
             out[:, bits_ch] = u.reshape(b, len(bits_ch), h, w)
         return torch.from_numpy(out)
-    return _unpack_torch(packed, device)
+    return unpack_masks_torch(packed, device)
 
 
-def _unpack_torch(packed: Mapping[str, Any], device: torch.device) -> torch.Tensor:
+def unpack_masks_torch(packed: Mapping[str, Any], device: torch.device) -> torch.Tensor:
     """:func:`unpack_masks` with torch ops on ``device`` (the GPU path)."""
     b, c, h, w = packed["shape"]
     bits_ch, dense_ch = packed["bits_ch"], packed["dense_ch"]

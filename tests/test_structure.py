@@ -5,6 +5,8 @@
   store; the evaluation modules (metrics, evaluate, submission) never import torch.
   Each rule is checked twice: in the source (every ``import`` statement, including the
   ones inside functions) and in a fresh interpreter (what importing really pulls in).
+* The module graph: no import cycle (lazy imports included), no private name imported
+  from another module, no module over :data:`MAX_MODULE_LINES` lines.
 * Packaging: every package folder is listed in ``pyproject.toml``.
 """
 
@@ -14,6 +16,7 @@ import ast
 import json
 import subprocess
 import sys
+from collections.abc import Mapping
 from pathlib import Path
 
 import pytest
@@ -179,3 +182,112 @@ def test_console_scripts_resolve() -> None:
             timeout=120,
         )
         assert proc.returncode == 0 and "Usage:" in proc.stdout, (name, proc.stderr[-2000:])
+
+
+# ------------------------------------------------------------- module graph and size
+
+#: The longest a module may grow (one concern a module; beyond this it has two).
+MAX_MODULE_LINES = 700
+
+
+def project_modules() -> dict[str, Path]:
+    """Every module of the three packages (dotted name -> file)."""
+    return {**modules("rasterkit"), **modules("motioncnn_model"), **modules("rasterkit_cli")}
+
+
+def _imports(path: Path, module: str, known: Mapping[str, Path]) -> list[tuple[str, str]]:
+    """(imported module, imported name or '') of every project import in ``path``,
+    anywhere in the file; ``from P import m`` of a submodule ``m`` counts as ``P.m``."""
+    out = []
+    package = module if path.name == "__init__.py" else module.rpartition(".")[0]
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            out += [(a.name, "") for a in node.names if a.name in known]
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package.split(".")[: len(package.split(".")) - node.level + 1]
+                source = ".".join([*base, node.module] if node.module else base)
+            else:
+                source = node.module or ""
+            for alias in node.names:
+                if f"{source}.{alias.name}" in known:
+                    out.append((f"{source}.{alias.name}", ""))
+                elif source in known:
+                    out.append((source, alias.name))
+    return out
+
+
+def import_cycles(graph: Mapping[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one module (Tarjan)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    cycles = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        for w in graph[v]:
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            component = []
+            while True:
+                w = stack.pop()
+                component.append(w)
+                if w == v:
+                    break
+            if len(component) > 1:
+                cycles.append(sorted(component))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return cycles
+
+
+def test_import_cycles_are_found() -> None:
+    # The detector itself, on a graph with one cycle of three and a self-contained tail.
+    graph = {"a": {"b"}, "b": {"c"}, "c": {"a", "d"}, "d": set()}
+    assert import_cycles(graph) == [["a", "b", "c"]]
+    assert import_cycles({"a": {"b"}, "b": set()}) == []
+
+
+def test_no_import_cycle() -> None:
+    """No two modules import each other, directly or round a loop, even lazily (inside a
+    function): a lazy import that closes a loop is a cycle waiting for a refactoring."""
+    known = project_modules()
+    graph = {
+        name: {m for m, _ in _imports(path, name, known) if m != name}
+        for name, path in known.items()
+    }
+    assert import_cycles(graph) == []
+
+
+def test_no_private_name_crosses_a_module_boundary() -> None:
+    """A module imports only public names from another (``from m import _x`` means ``_x``
+    wants to be public, or to live where it is used), and a private module
+    (``_scenario_wire``) only from beside it, in its own package."""
+    known = project_modules()
+    offending = []
+    for name, path in known.items():
+        package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+        for source, imported in _imports(path, name, known):
+            private_name = imported.startswith("_") and not imported.startswith("__")
+            parts = source.split(".")
+            private_module = any(p.startswith("_") and not p.startswith("__") for p in parts)
+            if private_name or (private_module and package != ".".join(parts[:-1])):
+                offending.append(f"{name}: {source} {imported}".rstrip())
+    assert offending == []
+
+
+def test_no_module_is_over_the_limit() -> None:
+    long = {
+        name: n
+        for name, path in project_modules().items()
+        if (n := len(path.read_text().splitlines())) > MAX_MODULE_LINES
+    }
+    assert long == {}, f"over {MAX_MODULE_LINES} lines: {long}"

@@ -11,7 +11,8 @@ torch = pytest.importorskip("torch")
 
 
 from motioncnn_model.dataset import MotionDataset  # noqa: E402
-from motioncnn_model.loader import BatchLoader, _unpack_torch, pack_masks, unpack_masks  # noqa: E402
+from motioncnn_model.loader import BatchLoader, pack_masks, unpack_masks  # noqa: E402
+from motioncnn_model.transport import unpack_masks_torch  # noqa: E402
 from motioncnn_model.sampler import EpochBatchSampler  # noqa: E402
 from rasterkit.store import open_store  # noqa: E402
 
@@ -234,7 +235,7 @@ def test_pack_masks_lossless_for_any_values() -> None:
     assert packed["bits_ch"].tolist() == [1, 2, 3, 5]
     assert np.array_equal(unpack_masks(packed, "cpu").numpy(), raster)
     # the torch implementation that runs on a GPU, here on the CPU
-    assert np.array_equal(_unpack_torch(packed, torch.device("cpu")).numpy(), raster)
+    assert np.array_equal(unpack_masks_torch(packed, torch.device("cpu")).numpy(), raster)
 
 
 def test_workers_get_no_fields_or_handles(small_store) -> None:
