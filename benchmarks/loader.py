@@ -49,7 +49,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from motioncnn_model.dataset import MotionDataset, SampleDataset
+from motioncnn_model.dataset import SampleDataset, StoreDataset
 from motioncnn_model.loader import BatchLoader
 from motioncnn_model.sampler import EpochBatchSampler
 from motioncnn_model.shard_dataset import ShardDataset
@@ -267,7 +267,7 @@ def npz_rows(store_path: str, tmp: Path, args: argparse.Namespace) -> tuple[list
 
 
 def loader_rows(
-    store_ds: MotionDataset, shard_ds: ShardDataset, args: argparse.Namespace
+    store_ds: StoreDataset, shard_ds: ShardDataset, args: argparse.Namespace
 ) -> tuple[list[Row], list[BatchLoader]]:
     """The BatchLoader rows: the store per transport and worker count, then the shards."""
     rows: list[Row] = []
@@ -324,7 +324,7 @@ def main() -> None:
         shard_ds = open_shard_dataset(shards, options, tmp)
         sys.stderr.write(f"prepared {n} samples in {time.perf_counter() - t0:.1f} s\n")
         rows.append(("store[i], one at a time", "1 proc", store_runner(store_path, args.batches)))
-        more, loaders = loader_rows(MotionDataset(store_path), shard_ds, args)
+        more, loaders = loader_rows(StoreDataset(store_path), shard_ds, args)
         rates = measure(rows + more, args.rounds)
 
         cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()

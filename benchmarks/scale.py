@@ -140,11 +140,11 @@ def reads(url: str, n: int, seed: int) -> dict[str, float]:
 def loader_rate(url: str, workers: int, batches: int) -> tuple[float, int]:
     """Samples/s of random batches of 48 through BatchLoader (from its second batch: the
     workers are up), and the peak requests in flight of one worker-side batch read."""
-    from motioncnn_model.dataset import MotionDataset
+    from motioncnn_model.dataset import StoreDataset
     from motioncnn_model.loader import BatchLoader
     from motioncnn_model.sampler import EpochBatchSampler
 
-    ds = MotionDataset(url)
+    ds = StoreDataset(url)
     sampler = EpochBatchSampler(len(ds), BATCH, seed=0)
     loader = BatchLoader(ds, sampler, device="cpu", num_workers=workers, normalize=False)
     count, t0 = 0, 0.0

@@ -34,7 +34,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from motioncnn_model.config import TrainConfig
-from motioncnn_model.dataset import MotionDataset
+from motioncnn_model.dataset import StoreDataset
 from motioncnn_model.loader import BatchLoader
 from motioncnn_model.loss import mixture_nll
 from motioncnn_model.model import MotionCNN
@@ -140,7 +140,7 @@ def make_store(tmp: Path, args: argparse.Namespace) -> tuple[str, str]:
 def loader_rows(
     store: str, what: str, batch: int, device: torch.device, args: argparse.Namespace
 ) -> list[dict[str, Any]]:
-    ds = MotionDataset(store)
+    ds = StoreDataset(store)
     sampler = EpochBatchSampler(len(ds), batch, seed=0)
     cuda = device.type == "cuda"
     loader = BatchLoader(ds, sampler, device=device, num_workers=args.workers, channels_last=cuda)

@@ -12,7 +12,7 @@ cheap (no torch); the submodules need torch and timm (the ``model`` extra):
   the true likelihood of the model); ``"valid_steps"`` divides by the number of valid
   steps (see the module doc for the trade-off).
 * :mod:`motioncnn_model.dataset` -- :class:`~motioncnn_model.dataset.SampleDataset`, the
-  dataset interface, and :class:`~motioncnn_model.dataset.MotionDataset` over one or
+  dataset interface, and :class:`~motioncnn_model.dataset.StoreDataset` over one or
   several stores; :mod:`motioncnn_model.shard_dataset` --
   :class:`~motioncnn_model.shard_dataset.ShardDataset` over TFRecord shards, rasterized
   in the loader; :func:`motioncnn_model.inputs.open_dataset` opens either from paths.
@@ -46,8 +46,8 @@ __all__ = [
     "BatchLoader",
     "EpochBatchSampler",
     "MotionCNN",
-    "MotionDataset",
     "ShardDataset",
+    "StoreDataset",
     "TrainConfig",
     "Trainer",
     "load_model",
@@ -57,7 +57,7 @@ __all__ = [
 _LAZY = {
     "BatchLoader": "motioncnn_model.loader",
     "EpochBatchSampler": "motioncnn_model.sampler",
-    "MotionDataset": "motioncnn_model.dataset",
+    "StoreDataset": "motioncnn_model.dataset",
     "MotionCNN": "motioncnn_model.model",
     "ShardDataset": "motioncnn_model.shard_dataset",
     "TrainConfig": "motioncnn_model.config",

@@ -13,7 +13,7 @@
     and :meth:`~SampleDataset.split` (``by="scenario"`` keeps a scenario's samples on one
     side). A subclass says where samples come from; everything else is shared here.
 
-:class:`MotionDataset`
+:class:`StoreDataset`
     Samples of one or several rasterkit stores, concatenated in the order given.
     (:class:`~motioncnn_model.shard_dataset.ShardDataset` is the other kind: TFRecord
     shards rasterized in the loader; :func:`motioncnn_model.inputs.open_dataset` opens
@@ -49,9 +49,9 @@ from rasterkit.store import CompressedRasters, Store, open_store
 
 __all__ = [
     "META_FIELDS",
-    "MotionDataset",
     "RasterSource",
     "SampleDataset",
+    "StoreDataset",
     "StoreRasters",
     "as_stores",
 ]
@@ -374,7 +374,7 @@ class SampleDataset(Dataset, ABC):
         return [self.subset(np.nonzero(sample_side == s)[0]) for s in range(len(fr))]
 
 
-class MotionDataset(SampleDataset):
+class StoreDataset(SampleDataset):
     """Samples of one or several rasterkit stores, concatenated (see the module doc).
 
     Args:
@@ -428,7 +428,7 @@ class MotionDataset(SampleDataset):
         return self.stores[0].raster_spec
 
     def __repr__(self) -> str:
-        return f"<MotionDataset {len(self)} of {self.total} samples in {len(self.stores)} stores>"
+        return f"<StoreDataset {len(self)} of {self.total} samples in {len(self.stores)} stores>"
 
     def provenance(self) -> list[dict[str, Any]]:
         """Per store: url, number of samples and the store's root attributes (what it
@@ -444,8 +444,8 @@ class MotionDataset(SampleDataset):
         """None: a store reads any sample as fast as any other, so there is no grouping."""
         return None
 
-    def _with_indices(self, indices: np.ndarray) -> MotionDataset:
-        return MotionDataset(self.stores, indices, _fields=self._fields)
+    def _with_indices(self, indices: np.ndarray) -> StoreDataset:
+        return StoreDataset(self.stores, indices, _fields=self._fields)
 
     # -- fields
 
@@ -464,3 +464,18 @@ class MotionDataset(SampleDataset):
                 del fresh, sf
             self._fields = {k: np.concatenate(v) for k, v in parts.items()}
         return self._fields
+
+
+def __getattr__(name: str) -> Any:
+    """``MotionDataset``, the earlier name of :class:`StoreDataset`: still importable,
+    with a :class:`DeprecationWarning`."""
+    if name == "MotionDataset":
+        import warnings
+
+        warnings.warn(
+            "motioncnn_model.dataset.MotionDataset is now StoreDataset (beside ShardDataset)",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        return StoreDataset
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -4,7 +4,7 @@
 ``zarr.json`` is a store, anything else names TFRecord shards: files, globs,
 directories of shards, fsspec URLs; :func:`rasterkit.inputs.classify_inputs`) and
 returns the matching :class:`~motioncnn_model.dataset.SampleDataset`: a
-:class:`~motioncnn_model.dataset.MotionDataset` over the stores, or a
+:class:`~motioncnn_model.dataset.StoreDataset` over the stores, or a
 :class:`~motioncnn_model.shard_dataset.ShardDataset` whose samples the loader
 rasterizes with the conversion's ``options``. Stores are the default and the fastest
 path; shards spare the conversion.
@@ -16,7 +16,7 @@ import os
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from motioncnn_model.dataset import MotionDataset, SampleDataset
+from motioncnn_model.dataset import SampleDataset, StoreDataset
 from motioncnn_model.shard_dataset import ShardDataset
 from rasterkit.inputs import classify_inputs
 from rasterkit.reading import ConvertOptions
@@ -57,7 +57,7 @@ def open_dataset(
         return ShardDataset(inputs)
     found = classify_inputs(inputs)
     if found.stores:
-        return MotionDataset(found.items)
+        return StoreDataset(found.items)
     return ShardDataset.open(
         found.items, options, cache_dir=cache_dir, workers=workers, on_shard=on_shard
     )

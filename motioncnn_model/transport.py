@@ -29,7 +29,14 @@ from motioncnn_model.dataset import RasterSource
 from motioncnn_model.sampler import EpochBatchSampler
 from rasterkit.errors import RasterkitError
 
-__all__ = ["SharedRing", "WorkItems", "WorkerSource", "pack_masks", "unpack_masks", "unpack_masks_torch"]
+__all__ = [
+    "SharedRing",
+    "WorkItems",
+    "WorkerSource",
+    "pack_masks",
+    "unpack_masks",
+    "unpack_masks_torch",
+]
 
 
 def pack_masks(raster: np.ndarray, scratch: np.ndarray | None = None) -> dict[str, Any]:

@@ -10,14 +10,14 @@ import pytest
 torch = pytest.importorskip("torch")
 
 
-from motioncnn_model.dataset import MotionDataset  # noqa: E402
+from motioncnn_model.dataset import StoreDataset  # noqa: E402
 from motioncnn_model.loader import BatchLoader, pack_masks, unpack_masks  # noqa: E402
-from motioncnn_model.transport import unpack_masks_torch  # noqa: E402
 from motioncnn_model.sampler import EpochBatchSampler  # noqa: E402
+from motioncnn_model.transport import unpack_masks_torch  # noqa: E402
 from rasterkit.store import open_store  # noqa: E402
 
 
-def direct(ds: MotionDataset, gidx: np.ndarray) -> dict[str, np.ndarray]:
+def direct(ds: StoreDataset, gidx: np.ndarray) -> dict[str, np.ndarray]:
     """Reads of the same samples straight from the stores, one at a time."""
     rasters, xy, valid = [], [], []
     for g in gidx.tolist():
@@ -74,7 +74,7 @@ def test_sampler_rank_split(drop_last: bool) -> None:
 
 
 def test_dataset_items_and_concatenation(small_store, small_val_store) -> None:
-    ds = MotionDataset([small_store, small_val_store])
+    ds = StoreDataset([small_store, small_val_store])
     n0 = len(open_store(small_store))
     assert len(ds) == n0 + len(open_store(small_val_store))
     for pos in (0, n0 - 1, n0, len(ds) - 1):
@@ -93,7 +93,7 @@ def test_dataset_items_and_concatenation(small_store, small_val_store) -> None:
 
 
 def test_split_subsample_deterministic_and_disjoint(small_store, small_val_store) -> None:
-    ds = MotionDataset([small_store, small_val_store])
+    ds = StoreDataset([small_store, small_val_store])
     a, b, c = ds.split([0.6, 0.3, 0.1], seed=5)
     assert [x.indices.tolist() for x in (a, b, c)] == [
         x.indices.tolist() for x in ds.split([0.6, 0.3, 0.1], seed=5)
@@ -122,7 +122,7 @@ def test_split_subsample_deterministic_and_disjoint(small_store, small_val_store
     [("compressed", 0), ("compressed", 2), ("packed", 1), ("raw", 0)],
 )
 def test_loader_batches_equal_direct_reads(full_store, transport: str, workers: int) -> None:
-    ds = MotionDataset(full_store)
+    ds = StoreDataset(full_store)
     sampler = EpochBatchSampler(len(ds), 12, seed=7, drop_last=False)
     sampler.set_epoch(1)
     loader = BatchLoader(
@@ -145,8 +145,8 @@ def test_loader_batches_equal_direct_reads(full_store, transport: str, workers: 
 def test_loader_reads_a_store_on_an_object_store(full_store, transport: str, workers: int) -> None:
     """Through the latency test file system (rasterkit's object-store paths): the
     compressed chunks travel from every location, and the batches equal local reads."""
-    ds = MotionDataset(f"latency://{full_store}")
-    local = MotionDataset(full_store)
+    ds = StoreDataset(f"latency://{full_store}")
+    local = StoreDataset(full_store)
     sampler = EpochBatchSampler(len(ds), 12, seed=3, drop_last=False)
     loader = BatchLoader(
         ds, sampler, device="cpu", num_workers=workers, transport=transport, normalize=False
@@ -162,13 +162,13 @@ def test_loader_reads_a_store_on_an_object_store(full_store, transport: str, wor
 
 
 def test_loader_auto_uses_compressed_chunks_for_local_stores(small_store) -> None:
-    ds = MotionDataset(small_store)
+    ds = StoreDataset(small_store)
     loader = BatchLoader(ds, EpochBatchSampler(len(ds), 4), device="cpu")
     assert loader.transport == "compressed"
 
 
 def test_loader_normalize_transpose_and_subset_indices(small_store, small_val_store) -> None:
-    ds = MotionDataset([small_store, small_val_store]).subsample(0.5, seed=1)
+    ds = StoreDataset([small_store, small_val_store]).subsample(0.5, seed=1)
     sampler = EpochBatchSampler(len(ds), 5, seed=2, drop_last=True)
     raw = list(BatchLoader(ds, sampler, device="cpu", normalize=False))
     f = list(BatchLoader(ds, sampler, device="cpu", transpose_hw=True, background=False))
@@ -181,7 +181,7 @@ def test_loader_normalize_transpose_and_subset_indices(small_store, small_val_st
 
 
 def test_loader_mirror_augmentation(small_store) -> None:
-    ds = MotionDataset(small_store)
+    ds = StoreDataset(small_store)
     sampler = EpochBatchSampler(len(ds), 8, seed=0)
     plain = list(BatchLoader(ds, sampler, device="cpu", normalize=False))
     runs = [
@@ -204,7 +204,7 @@ def test_loader_mirror_augmentation(small_store) -> None:
 
 
 def test_mirror_flips_depend_on_the_sample_not_on_batching_or_rank(small_store) -> None:
-    ds = MotionDataset(small_store)
+    ds = StoreDataset(small_store)
 
     def flips(batch_size: int, rank: int = 0, world_size: int = 1) -> dict[int, bool]:
         sampler = EpochBatchSampler(
@@ -239,9 +239,19 @@ def test_pack_masks_lossless_for_any_values() -> None:
 
 
 def test_workers_get_no_fields_or_handles(small_store) -> None:
-    ds = MotionDataset(small_store)
+    ds = StoreDataset(small_store)
     loader = BatchLoader(ds, EpochBatchSampler(len(ds), 4), device="cpu", num_workers=1)
     blob = pickle.dumps(loader._source)  # what a spawned worker receives
     assert len(blob) < 200_000
     clone = pickle.loads(blob)
     assert all(not s._fds for s in clone.rasters.stores)
+
+
+def test_the_old_name_of_the_store_dataset_imports_with_a_warning() -> None:
+    import motioncnn_model.dataset as dataset
+
+    with pytest.warns(DeprecationWarning, match="StoreDataset"):
+        old = dataset.MotionDataset
+    assert old is dataset.StoreDataset
+    with pytest.raises(AttributeError):
+        dataset.NoSuchDataset  # noqa: B018

@@ -19,7 +19,7 @@ torch = pytest.importorskip("torch")
 
 from motioncnn_model.augment import FrameAugment  # noqa: E402
 from motioncnn_model.config import TrainConfig  # noqa: E402
-from motioncnn_model.dataset import MotionDataset  # noqa: E402
+from motioncnn_model.dataset import StoreDataset  # noqa: E402
 from motioncnn_model.inputs import open_dataset  # noqa: E402
 from motioncnn_model.loader import BatchLoader  # noqa: E402
 from motioncnn_model.sampler import EpochBatchSampler  # noqa: E402
@@ -186,7 +186,7 @@ def test_real_record_all_agents_equals_the_converted_store(
 @pytest.mark.parametrize(("workers", "transport"), [(0, "raw"), (2, "raw"), (2, "packed")])
 def test_loader_batches_equal_store_batches(small_store: str, workers: int, transport: str) -> None:
     shards = ShardDataset.open(shards_of(small_store), options_of(small_store))
-    store = MotionDataset(small_store)
+    store = StoreDataset(small_store)
     sampler = EpochBatchSampler(len(shards), 5, seed=2, groups=shards.sample_groups())
     sampler.set_epoch(3)
     seen = []
@@ -390,7 +390,7 @@ def test_augmented_targets_map_back_to_the_same_world_points(small_store: str) -
 
 def test_augmentation_off_is_byte_identical_and_draws_are_per_sample(small_store: str) -> None:
     ds = ShardDataset.open(shards_of(small_store), options_of(small_store))
-    store = MotionDataset(small_store)
+    store = StoreDataset(small_store)
     s1 = EpochBatchSampler(len(ds), 4, seed=0, groups=ds.sample_groups(), window=1)
     s2 = EpochBatchSampler(len(ds), 7, seed=9, groups=ds.sample_groups(), window=2)
     off = drain(loader(ds, s1, rotate_deg=0.0, shift_m=0.0))
@@ -408,7 +408,7 @@ def test_augmentation_off_is_byte_identical_and_draws_are_per_sample(small_store
 
 
 def test_augmentation_needs_shards(small_store: str) -> None:
-    store = MotionDataset(small_store)
+    store = StoreDataset(small_store)
     with pytest.raises(ValueError, match="shard input"):
         loader(store, EpochBatchSampler(len(store), 4), rotate_deg=5.0)
 
@@ -531,7 +531,7 @@ def test_store_input_refuses_shard_options(small_store: str, tmp_path: Path, con
 
 
 def test_open_dataset_tells_stores_from_shards(small_store: str) -> None:
-    assert isinstance(open_dataset(small_store), MotionDataset)
+    assert isinstance(open_dataset(small_store), StoreDataset)
     assert isinstance(open_dataset(shards_of(small_store), options_of(small_store)), ShardDataset)
     with pytest.raises(ValueError, match="not both"):
         open_dataset([small_store, *shards_of(small_store)])
