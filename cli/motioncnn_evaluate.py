@@ -17,7 +17,7 @@ from rasterkit_cli.motioncnn_inputs import (
     convert_options,
     load_checkpoint_model,
     load_predictions,
-    open_store,
+    open_inputs,
     predictions_option,
     store_option,
 )
@@ -68,7 +68,7 @@ def evaluate_command(
     if (predictions_path is None) == (checkpoint is None):
         raise click.UsageError("give exactly one of --predictions and --checkpoint")
     loaded = load_checkpoint_model(checkpoint, device)
-    store = open_store(
+    store = open_inputs(
         store_path, convert_options(ctx, read_options, store_path, loaded and loaded[1])
     )
     preds = load_predictions(store, predictions_path, loaded)

@@ -35,7 +35,7 @@ __all__ = [
     "convert_options",
     "load_checkpoint_model",
     "load_predictions",
-    "open_store",
+    "open_inputs",
     "predictions_option",
     "shard_options",
     "store_option",
@@ -146,7 +146,7 @@ def predictions_option(required: bool = True) -> Callable[[F], F]:
     )
 
 
-def open_store(paths: tuple[str, ...], options: ConvertOptions | None = None) -> SampleSource:
+def open_inputs(paths: tuple[str, ...], options: ConvertOptions | None = None) -> SampleSource:
     """The store at ``paths`` (exactly one), or the samples of the TFRecord shards they
     name, read with ``options`` (:func:`rasterkit.inputs.open_samples`): what
     reads like a store. A click error if they do not open."""

@@ -13,7 +13,7 @@ from rasterkit_cli.common import CONTEXT
 from rasterkit_cli.motioncnn_inputs import (
     convert_options,
     load_predictions,
-    open_store,
+    open_inputs,
     predictions_option,
     shard_options,
     store_option,
@@ -127,7 +127,7 @@ def submit_command(
     from motioncnn_model.evaluate import plan_evaluation
     from motioncnn_model.submission import build_submission, write_submission
 
-    store = open_store(store_path, convert_options(ctx, read_options, store_path))
+    store = open_inputs(store_path, convert_options(ctx, read_options, store_path))
     preds = load_predictions(store, predictions_path)
     if not allow_partial:
         try:

@@ -11,7 +11,7 @@ from rasterkit_cli.common import CONTEXT
 from rasterkit_cli.motioncnn_inputs import (
     convert_options,
     load_predictions,
-    open_store,
+    open_inputs,
     predictions_option,
     shard_options,
     store_option,
@@ -69,7 +69,7 @@ def visualize_command(
     the legend) and the ground truth, to a PNG."""
     from motioncnn_model.visualize import render_predictions
 
-    store = open_store(store_path, convert_options(ctx, read_options, store_path))
+    store = open_inputs(store_path, convert_options(ctx, read_options, store_path))
     preds = load_predictions(store, predictions_path)
     try:
         path = render_predictions(
