@@ -48,7 +48,7 @@ DEFAULT_REAL_SCENARIO = SHARED / "motion_data_one_scenario.tfrecord"
 PRELOAD = ("rasterkit._preload_scenario",)
 
 #: The 1e6 m boxes of ``--huge-boxes`` are beyond the default scene limits (a bad
-#: record, see rasterkit.validate): the benchmark lets them through to time drawing them.
+#: record, see rasterkit.limits): the benchmark lets them through to time drawing them.
 HUGE_BOX_LIMITS = ["max_box_size=inf"]
 
 

@@ -1,7 +1,7 @@
 """What the scene validation costs: ``validate_scene`` per record against the conversion.
 
 Issue #9 allows validation and the drawing's clipping together at most 2% of the
-conversion time. This times :func:`rasterkit.validate.validate_scene` on each real
+conversion time. This times :func:`rasterkit.limits.validate_scene` on each real
 record (the tf.Example one and the two Scenario ones; many calls, best and median of
 repeats) and, side by side (round robin, so a noisy spell hits both), the
 conversion's own per-record time of the real tf.Example record (replicated into one
@@ -24,9 +24,9 @@ from pathlib import Path
 
 from rasterkit.convert import ConvertOptions, convert
 from rasterkit.executors import ProcessExecutor, single_thread_environment
+from rasterkit.limits import validate_scene
 from rasterkit.presets import get_preset
 from rasterkit.scene import Scene
-from rasterkit.validate import validate_scene
 from rasterkit.womd import iter_records, write_records
 from rasterkit.womd.formats import parse_record
 

@@ -23,7 +23,7 @@ bad record (not an Example or Scenario,   fails the shard by default; with
 of the other format than its shard's,     ``skip_bad_records`` it is skipped and
 missing feature or field, wrong length,   counted by reason
 NaN/inf; a value beyond the scene limits
-of :mod:`rasterkit.validate`)
+of :mod:`rasterkit.limits`)
 empty roadgraph                           not an error: the map channels stay empty
 scene with no agent to predict            skipped and counted
 selected agent invalid at current step    skipped and counted

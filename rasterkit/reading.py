@@ -17,13 +17,13 @@ from functools import cached_property
 from typing import Any
 
 from rasterkit.errors import CorruptRecordError, RecordError
+from rasterkit.limits import SceneLimits, validate_scene
 from rasterkit.options import DeclaredOption, declared_options, option
 from rasterkit.presets import RasterSpec
 from rasterkit.repair import repair_scene
 from rasterkit.samples import SELECTIONS
 from rasterkit.scene import Scene
 from rasterkit.store import DEFAULT_RASTER_CODEC, DEFAULT_SHARD_SAMPLES, RASTER_CODECS
-from rasterkit.validate import SceneLimits, validate_scene
 from rasterkit.womd.features import ROADGRAPH_SAMPLES
 from rasterkit.womd.formats import INPUT_FORMATS, ShardFormat
 
@@ -100,7 +100,7 @@ class ConvertOptions:
 
     @cached_property
     def limits(self) -> SceneLimits:
-        """The :class:`~rasterkit.validate.SceneLimits` of ``scene_limits``."""
+        """The :class:`~rasterkit.limits.SceneLimits` of ``scene_limits``."""
         return SceneLimits().with_overrides(self.scene_limits)
 
     @classmethod
@@ -137,7 +137,7 @@ def read_scene(
 ) -> Scene | None:
     """The record's scene, its known defects repaired (:func:`~rasterkit.repair.
     repair_scene`, each repair appended to ``repairs``) and checked against
-    ``options.limits`` (:func:`~rasterkit.validate.validate_scene`); None for a bad
+    ``options.limits`` (:func:`~rasterkit.limits.validate_scene`); None for a bad
     record (one that does not parse or breaks a limit) skipped by
     ``skip_bad_records`` (counted in ``skipped`` by error class, the first 20
     messages kept in ``warnings``). Broken framing always raises. ``shard`` holds the

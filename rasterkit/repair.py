@@ -1,6 +1,6 @@
 """Repairs of the known defects of real WOMD data, made before the plausibility check.
 
-The plausibility check (:mod:`rasterkit.validate`) turns every value no real scene has
+The plausibility check (:mod:`rasterkit.limits`) turns every value no real scene has
 into a bad record. Some such values are not corruption but known labelling defects
 of the real data, with one unambiguous reading: a whole shard (or, with
 ``skip_bad_records``, a scene and its up to 8 targets) should not be lost for them.
@@ -40,9 +40,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from rasterkit.limits import SceneLimits
 from rasterkit.samples import select_agents
 from rasterkit.scene import Scene
-from rasterkit.validate import SceneLimits
 
 __all__ = ["CORRUPT", "Repair", "repair_scene"]
 

@@ -112,10 +112,10 @@ def test_import_rules_in_the_source(who, forbidden, why) -> None:
 
 
 def test_record_readers_stand_below_the_reader_of_either_format() -> None:
-    """detect, parse and scenario never import formats (which imports them): no cycle.
+    """detect, tf_example and scenario never import formats (which imports them): no cycle.
     In the source only: the ``rasterkit.womd`` package itself imports every reader."""
     all_modules = modules("rasterkit")
-    for name in ("rasterkit.womd.detect", "rasterkit.womd.parse", "rasterkit.womd.scenario"):
+    for name in ("rasterkit.womd.detect", "rasterkit.womd.tf_example", "rasterkit.womd.scenario"):
         imported = imported_names(all_modules[name], name)
         assert "rasterkit.womd.formats" not in imported, name
 

@@ -3,7 +3,7 @@
 This package is the one place that knows the WOMD format: TFRecord framing
 (:mod:`~rasterkit.womd.tfrecord`), the tf.Example schema (:mod:`~rasterkit.womd.example_pb`),
 the feature table (:mod:`~rasterkit.womd.features`), parsing into the format-neutral
-:class:`~rasterkit.scene.Scene` (:mod:`~rasterkit.womd.parse`), the TensorFlow
+:class:`~rasterkit.scene.Scene` (:mod:`~rasterkit.womd.tf_example`), the TensorFlow
 reference reader (:mod:`~rasterkit.womd.tf_reader`, needs ``rasterkit[tf]``) and a
 synthetic shard writer (:mod:`~rasterkit.womd.synthetic`, with the scenarios it writes
 made by :mod:`~rasterkit.womd.synthetic_scene` and :mod:`~rasterkit.womd.synthetic_map`).
@@ -30,17 +30,6 @@ from rasterkit.womd.formats import (
     detect_format,
     parse_record,
 )
-from rasterkit.womd.parse import (
-    FeatureError,
-    FeatureKindError,
-    FeatureLengthError,
-    FeatureValueError,
-    MissingFeatureError,
-    NotAnExampleError,
-    parse_example,
-    parse_scene,
-    scene_from_features,
-)
 from rasterkit.womd.scenario import (
     FieldLengthError,
     FieldValueError,
@@ -63,6 +52,17 @@ from rasterkit.womd.synthetic_scenario import (
     encode_scenario,
     make_scenario,
     write_scenario_shard,
+)
+from rasterkit.womd.tf_example import (
+    FeatureError,
+    FeatureKindError,
+    FeatureLengthError,
+    FeatureValueError,
+    MissingFeatureError,
+    NotAnExampleError,
+    parse_example,
+    parse_scene,
+    scene_from_features,
 )
 from rasterkit.womd.tf_reader import (
     iter_tf_records,

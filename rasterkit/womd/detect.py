@@ -1,6 +1,6 @@
 """Which of WOMD's two record formats a record is, from its bytes alone.
 
-Below both readers (:mod:`rasterkit.womd.parse`, :mod:`rasterkit.womd.scenario`) and
+Below both readers (:mod:`rasterkit.womd.tf_example`, :mod:`rasterkit.womd.scenario`) and
 :mod:`rasterkit.womd.formats`, which reads either format: the Scenario reader uses it
 to say that a record it cannot read is a tf.Example.
 

@@ -1,7 +1,7 @@
 """The WOMD tf.Example feature description: the one table of names, dtypes and shapes.
 
 Every WOMD feature rasterkit reads is declared here, once, and both parsers use it:
-:func:`rasterkit.womd.parse.parse_example` (our protobuf path) and
+:func:`rasterkit.womd.tf_example.parse_example` (our protobuf path) and
 :func:`rasterkit.womd.tf_reader.tf_parse_example` (the TensorFlow reference path, via
 :func:`rasterkit.womd.tf_reader.tf_feature_description`, which turns this table into
 TensorFlow's). Shapes follow the official WOMD tf.Example table

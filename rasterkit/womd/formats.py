@@ -1,7 +1,7 @@
 """Which of WOMD's two record formats a record is, and one parser for both.
 
 WOMD ships every split twice, as ``tf_example`` shards (``tf.train.Example``
-records, read by :func:`rasterkit.womd.parse.parse_scene`) and ``scenario`` shards
+records, read by :func:`rasterkit.womd.tf_example.parse_scene`) and ``scenario`` shards
 (``waymo.open_dataset.Scenario`` protos, read by
 :func:`rasterkit.womd.scenario.parse_scenario`). :func:`detect_format` tells them
 apart from the record bytes alone, and :func:`parse_record` reads either into the
@@ -25,8 +25,8 @@ from rasterkit.womd.detect import (
     detect_format,
 )
 from rasterkit.womd.features import normalize_version
-from rasterkit.womd.parse import parse_scene
 from rasterkit.womd.scenario import DEFAULT_VERSION, parse_scenario
+from rasterkit.womd.tf_example import parse_scene
 
 __all__ = ["FORMATS", "INPUT_FORMATS", "MAX_FIELDS", "FormatMismatchError", "RecordFormat"]
 __all__ += ["ShardFormat", "UnknownFormatError", "conversion_version", "detect_format"]
@@ -51,7 +51,7 @@ def parse_record(
     """One WOMD record, of either format, as a :class:`~rasterkit.scene.Scene`.
 
     ``format``: ``"auto"`` (:func:`detect_format`), ``"tf_example"``
-    (:func:`~rasterkit.womd.parse.parse_scene`) or ``"scenario"``
+    (:func:`~rasterkit.womd.tf_example.parse_scene`) or ``"scenario"``
     (:func:`~rasterkit.womd.scenario.parse_scenario`). ``source``/``index`` locate
     errors; ``version`` is the WOMD version: for tf.Example records the roadgraph
     size (detected when None), for Scenario records the conversion to follow

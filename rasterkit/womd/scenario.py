@@ -2,7 +2,7 @@
 
 WOMD ships every split twice: as tf.Example records and as
 ``waymo.open_dataset.Scenario`` protos. :func:`parse_scenario` reads the second kind
-straight into the scene model that :func:`rasterkit.womd.parse.parse_scene` builds
+straight into the scene model that :func:`rasterkit.womd.tf_example.parse_scene` builds
 from the first, and gives what parse_scene gives for the tf.Example that Waymo's own
 converter (``src/waymo_open_dataset/data_conversion/scenario_conversion.cc``,
 ``ScenarioToExample``) makes of the same Scenario: same agent slots, flags, types
@@ -89,7 +89,7 @@ unknown fields, lidar, camera tokens               ignored
 
 Values that parse but no real scene has (negative or duplicate ids, a box of 0 m,
 coordinates of 1e30, a scenario id with a NUL...) are
-:func:`rasterkit.validate.validate_scene`'s to reject; the conversion calls it on
+:func:`rasterkit.limits.validate_scene`'s to reject; the conversion calls it on
 every scene.
 
 A testing-split Scenario (11 steps: history and current only) gives a Scene whose
@@ -120,7 +120,7 @@ from rasterkit.errors import RecordError
 from rasterkit.scene import CURRENT, N_STEPS, Agents, Roadgraph, Scene, TrafficLights
 from rasterkit.womd.detect import UnknownFormatError, detect_format
 from rasterkit.womd.features import normalize_version
-from rasterkit.womd.parse import (
+from rasterkit.womd.tf_example import (
     FeatureError,
     FeatureLengthError,
     FeatureValueError,
@@ -672,7 +672,7 @@ def parse_scenario(
 ) -> Scene:
     """Decode one WOMD Scenario record straight into a :class:`Scene`.
 
-    The scene is what :func:`~rasterkit.womd.parse.parse_scene` gives for the
+    The scene is what :func:`~rasterkit.womd.tf_example.parse_scene` gives for the
     tf.Example Waymo's converter makes of this Scenario (module docstring).
     ``version`` (e.g. ``"1.1"``, ``"1.2"``; default :data:`DEFAULT_VERSION`) picks
     the conversion of that WOMD release (:data:`CONVERSIONS`); ``conversion`` gives

@@ -1,7 +1,7 @@
 """The TensorFlow reference reader: ``TFRecordDataset`` + ``tf.io.parse_single_example``.
 
 It is the yardstick the fast path (:mod:`rasterkit.womd.tfrecord` and
-:mod:`rasterkit.womd.parse`) is tested against, with the same feature table
+:mod:`rasterkit.womd.tf_example`) is tested against, with the same feature table
 (:mod:`rasterkit.womd.features`, as TensorFlow's by :func:`tf_feature_description`).
 TensorFlow is imported lazily and only needed here (the ``rasterkit[tf]`` extra).
 """
@@ -90,7 +90,7 @@ def tf_parse_example(raw: bytes, *, version: str | None = None) -> dict[str, np.
 
 def tf_parse_scene(raw: bytes, *, version: str | None = None):  # type: ignore[no-untyped-def]
     """A :class:`~rasterkit.scene.Scene` built from the TensorFlow-parsed features."""
-    from rasterkit.womd.parse import scene_from_features
+    from rasterkit.womd.tf_example import scene_from_features
 
     return scene_from_features(tf_parse_example(raw, version=version))
 

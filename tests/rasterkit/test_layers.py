@@ -342,7 +342,7 @@ def _naive_agent_masks(sc, target, box_size, min_id, fill, others, prepared_corn
 )
 def test_fast_agent_layers_equal_naive_drawing(hand, box_size, min_id, fill):
     from rasterkit.womd import make_features
-    from rasterkit.womd.parse import scene_from_features
+    from rasterkit.womd.tf_example import scene_from_features
 
     sc = scene_from_features(make_features(11))
     # Make some agents parked (identical boxes at every step) and some overlapping.

@@ -22,13 +22,6 @@ from rasterkit.errors import RecordError
 from rasterkit.scene import Scene
 from rasterkit.womd import scenario_pb
 from rasterkit.womd.formats import UnknownFormatError, detect_format, parse_record
-from rasterkit.womd.parse import (
-    FeatureLengthError,
-    FeatureValueError,
-    MissingFeatureError,
-    parse_example,
-    parse_scene,
-)
 from rasterkit.womd.scenario import (
     CONVERSIONS,
     FieldLengthError,
@@ -45,6 +38,13 @@ from rasterkit.womd.synthetic_scenario import (
     encode_scenario,
     make_scenario,
     write_scenario_shard,
+)
+from rasterkit.womd.tf_example import (
+    FeatureLengthError,
+    FeatureValueError,
+    MissingFeatureError,
+    parse_example,
+    parse_scene,
 )
 from rasterkit.womd.tfrecord import iter_records
 

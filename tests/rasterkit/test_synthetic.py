@@ -9,7 +9,6 @@ import pytest
 
 from rasterkit.scene import AGENT_TYPE_NAMES, ROADGRAPH_TYPE_NAMES
 from rasterkit.womd.example_pb import Example
-from rasterkit.womd.parse import parse_example, parse_scene
 from rasterkit.womd.synthetic import (
     encode_example,
     make_example,
@@ -17,6 +16,7 @@ from rasterkit.womd.synthetic import (
     write_example_dataset,
     write_shard,
 )
+from rasterkit.womd.tf_example import parse_example, parse_scene
 from rasterkit.womd.tfrecord import iter_records, resolve_inputs
 
 SEEDS = (0, 1, 2, 3)

@@ -58,7 +58,7 @@ slots that are not integers int64 holds exactly (NaN, 1.5, 1e20) become -1.
 
 Values that parse but no real scene has (a target at x = 1e30, a box of 0 m, a yaw
 of 1e30, duplicate ids, a type outside WOMD's codes, a scenario id with a NUL) are
-:func:`rasterkit.validate.validate_scene`'s to reject; the conversion calls it on
+:func:`rasterkit.limits.validate_scene`'s to reject; the conversion calls it on
 every scene.
 """
 

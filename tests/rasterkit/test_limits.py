@@ -19,17 +19,17 @@ import pytest
 from click.testing import CliRunner
 
 from rasterkit.convert import ConvertOptions, ShardError, convert
+from rasterkit.limits import DEFAULT_LIMITS, ImplausibleValueError, SceneLimits, validate_scene
 from rasterkit.presets import get_preset
 from rasterkit.scene import CURRENT
 from rasterkit.store import open_store
-from rasterkit.validate import DEFAULT_LIMITS, ImplausibleValueError, SceneLimits, validate_scene
 from rasterkit.womd import encode_example, make_features, write_records
 from rasterkit.womd.features import SEGMENTS
 from rasterkit.womd.formats import parse_record
-from rasterkit.womd.parse import FeatureValueError, parse_scene
 from rasterkit.womd.scenario import FieldValueError, parse_scenario
 from rasterkit.womd.scenario_pb import Scenario
 from rasterkit.womd.synthetic_scenario import encode_scenario
+from rasterkit.womd.tf_example import FeatureValueError, parse_scene
 from rasterkit.womd.tfrecord import iter_records
 from rasterkit_cli.rasterkit import main as cli
 

@@ -9,7 +9,8 @@ import pytest
 
 from rasterkit.errors import RecordError
 from rasterkit.womd.features import detect_version, feature_names, feature_specs
-from rasterkit.womd.parse import (
+from rasterkit.womd.synthetic import encode_example, make_example, make_features, write_shard
+from rasterkit.womd.tf_example import (
     FeatureKindError,
     FeatureLengthError,
     FeatureValueError,
@@ -19,7 +20,6 @@ from rasterkit.womd.parse import (
     parse_scene,
     scene_from_features,
 )
-from rasterkit.womd.synthetic import encode_example, make_example, make_features, write_shard
 from rasterkit.womd.tfrecord import iter_records, write_records
 
 SRC = "gs://bucket/training.tfrecord-00007-of-01000"
