@@ -33,6 +33,7 @@ from __future__ import annotations
 from typing import Literal
 
 from rasterkit.errors import RecordError
+from rasterkit.womd.wire import WireError, read_fields
 
 __all__ = ["FORMATS", "INPUT_FORMATS", "MAX_FIELDS", "RecordFormat", "UnknownFormatError"]
 __all__ += ["detect_format"]
@@ -66,57 +67,14 @@ class UnknownFormatError(RecordError):
     """A record that is neither a tf.Example nor a Scenario."""
 
 
-def _varint(raw: bytes, pos: int, end: int) -> tuple[int, int]:
-    result = shift = 0
-    while True:
-        if pos >= end or shift > 63:
-            raise ValueError("truncated or overlong varint")
-        byte = raw[pos]
-        pos += 1
-        result |= (byte & 0x7F) << shift
-        if byte < 0x80:
-            return result, pos
-        shift += 7
-
-
-def _fields(
-    raw: bytes, limit: int, pos: int = 0, n: int | None = None
-) -> list[tuple[int, int, int, int]]:
-    """The first ``limit`` fields of the message in ``raw[pos:n]`` (the whole record
-    by default): (number, wire type, value start, value end)."""
-    out = []
-    n = len(raw) if n is None else n
-    while pos < n and len(out) < limit:
-        tag, pos = _varint(raw, pos, n)
-        number, wire = tag >> 3, tag & 7
-        if number == 0:
-            raise ValueError("field number 0")
-        start = pos
-        if wire == 0:
-            _, pos = _varint(raw, pos, n)
-        elif wire == 1:
-            pos += 8
-        elif wire == 2:
-            length, start = _varint(raw, pos, n)
-            pos = start + length
-        elif wire == 5:
-            pos += 4
-        else:  # groups (never in WOMD records) and invalid wire types
-            raise ValueError(f"wire type {wire}")
-        if pos > n:
-            raise ValueError("field past the end of the record")
-        out.append((number, wire, start, pos))
-    return out
-
-
 def _features_content(raw: bytes, start: int, end: int) -> bool:
     """Whether ``raw[start:end]`` begins like a Features message (a map entry) or is
     empty."""
     if start == end:
         return True
     try:
-        (first,) = _fields(raw, 1, start, end)
-    except ValueError:
+        (first,) = read_fields(raw, 1, start, end)
+    except WireError:
         return False
     return first[:2] == (1, 2)
 
@@ -129,8 +87,8 @@ def detect_format(
     ``source`` and ``index``, for a record of neither format."""
     raw = bytes(raw)
     try:
-        fields = _fields(raw, MAX_FIELDS)
-    except ValueError as exc:
+        fields = read_fields(raw, MAX_FIELDS)
+    except WireError as exc:
         raise UnknownFormatError(
             f"record is neither a tf.Example nor a Scenario (not protobuf: {exc})", source, index
         ) from None

@@ -79,6 +79,7 @@ from rasterkit.womd.features import (
     feature_specs,
     normalize_version,
 )
+from rasterkit.womd.wire import WireError, read_varint
 
 __all__ = [
     "SCENE_FEATURES",
@@ -147,27 +148,6 @@ _FIELD_KIND = {1: "bytes_list", 2: "float_list", 3: "int64_list"}
 # the authority on what is a valid tf.Example.
 
 
-class _NotCanonical(Exception):
-    pass
-
-
-def _varint(buf: bytes, pos: int) -> tuple[int, int]:
-    byte = buf[pos]
-    if byte < 0x80:
-        return byte, pos + 1
-    result, shift = byte & 0x7F, 7
-    pos += 1
-    while True:
-        byte = buf[pos]
-        result |= (byte & 0x7F) << shift
-        pos += 1
-        if byte < 0x80:
-            return result, pos
-        shift += 7
-        if shift > 63:
-            raise _NotCanonical
-
-
 def _scan(raw: bytes) -> dict[str, tuple[int, int, int, int, int]] | None:
     """``{name: (list field, list start, list end, data start, data end)}`` or None.
 
@@ -179,23 +159,23 @@ def _scan(raw: bytes) -> dict[str, tuple[int, int, int, int, int]] | None:
         n = len(raw)
         if n < 2 or raw[0] != 0x0A:
             return None
-        length, pos = _varint(raw, 1)
+        length, pos = read_varint(raw, 1, n)
         if pos + length != n:
             return None
         out: dict[str, tuple[int, int, int, int, int]] = {}
         while pos < n:
             if raw[pos] != 0x0A:
                 return None
-            length, pos = _varint(raw, pos + 1)
+            length, pos = read_varint(raw, pos + 1, n)
             entry_end = pos + length
             if entry_end > n or raw[pos] != 0x0A:
                 return None
-            length, p = _varint(raw, pos + 1)
+            length, p = read_varint(raw, pos + 1, n)
             key = raw[p : p + length].decode("utf-8")
             p += length
             if p >= entry_end or raw[p] != 0x12:
                 return None
-            length, p = _varint(raw, p + 1)
+            length, p = read_varint(raw, p + 1, n)
             if p + length != entry_end:
                 return None
             pos = entry_end
@@ -206,7 +186,7 @@ def _scan(raw: bytes) -> dict[str, tuple[int, int, int, int, int]] | None:
             field = tag >> 3
             if tag & 7 != 2 or field not in _FIELD_KIND:
                 return None
-            length, list_start = _varint(raw, p + 1)
+            length, list_start = read_varint(raw, p + 1, n)
             if list_start + length != entry_end:
                 return None
             if field == 1 or length == 0:  # bytes lists go to protobuf whole
@@ -214,7 +194,7 @@ def _scan(raw: bytes) -> dict[str, tuple[int, int, int, int, int]] | None:
                 continue
             if raw[list_start] != 0x0A:
                 return None
-            length, data_start = _varint(raw, list_start + 1)
+            length, data_start = read_varint(raw, list_start + 1, n)
             if data_start + length != entry_end:
                 return None
             if field == 2 and length % 4:
@@ -223,7 +203,7 @@ def _scan(raw: bytes) -> dict[str, tuple[int, int, int, int, int]] | None:
                 return None
             out[key] = (field, list_start, entry_end, data_start, entry_end)
         return out
-    except (IndexError, UnicodeDecodeError, _NotCanonical):
+    except (IndexError, UnicodeDecodeError, WireError):
         return None
 
 
