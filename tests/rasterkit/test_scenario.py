@@ -278,21 +278,22 @@ def _message_decode(raw: bytes) -> dict:
 @pytest.mark.real
 @pytest.mark.parametrize("which", ["one_scenario", "big_scenario"])
 def test_decoder_reads_what_protobuf_reads(which: str, request: pytest.FixtureRequest) -> None:
+    from rasterkit.womd import _scenario_tracks as tr
     from rasterkit.womd import _scenario_wire as w
-    from rasterkit.womd.scenario import _run_decoder
+    from rasterkit.womd.scenario_decode import run_decoder
 
     raw = request.getfixturevalue(which)
     expected = _message_decode(raw)
-    d = _run_decoder(raw)
+    d = run_decoder(raw)
     assert d is not None
     t = d.tracks
     got_tracks = [
         tuple(int(v) for v in row)
-        for row in t[:, [w.T_ID, w.T_TYPE, w.T_STATES, w.T_VALID, w.T_CURRENT_VALID]]
+        for row in t[:, [tr.T_ID, tr.T_TYPE, tr.T_STATES, tr.T_VALID, tr.T_CURRENT_VALID]]
     ]
     assert got_tracks == [tuple(int(v) for v in row) for row in expected["tracks"]]
     cur = d.tcur.view(np.float64)
-    valid_cur = t[:, w.T_CURRENT_VALID] > 0
+    valid_cur = t[:, tr.T_CURRENT_VALID] > 0
     assert np.array_equal(cur[valid_cur], np.array(expected["current"])[valid_cur])
     feats = [tuple(int(v) for v in (r[0], r[1], r[2], r[4] - r[3])) for r in d.feats]
     assert feats == expected["features"]
