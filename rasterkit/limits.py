@@ -1,60 +1,11 @@
 """Plausibility limits of a scene: values no real WOMD scene has are errors, not data.
 
-A record can parse into a :class:`~rasterkit.scene.Scene` and still hold values that
-no real scene has: a target at x = 1e30 (its stored ``current_xy`` is then 1e30 and
-its ``future_xy`` up to 3e38), a box of 0, -1 or 1e6 m, a yaw of 1e30 rad, a scene
-moved 1e7 m away (float32 has 1 m resolution there), an empty scenario id, two agents
-with one id (predictions, metrics and submissions key on the id). Stored as they
-come, they would corrupt training and evaluation without a word.
-:func:`validate_scene` raises :class:`ImplausibleValueError` for them, naming the
-shard, the record, the field (the :class:`~rasterkit.scene.Scene` field, e.g.
-``agents.xy``), the agent (slot, object id, role) and step, and the offending value.
-The conversion calls it on every record right after parsing, so a record that
-breaks a limit fails its shard, or is skipped and counted with
-``skip_bad_records``.
-
-Limits (:class:`SceneLimits`; the judgement calls are parameters, chosen from the
-real WOMD records in ``shared/womd``: one tf.Example record, two Scenario records)::
-
-    ====================  ==========  ==============================================
-    limit                 default     real records (tf.Example; Scenario; Scenario)
-    ====================  ==========  ==============================================
-    max_coordinate        1e5 m       |x|, |y| of valid states, roadgraph points and
-                                      signals: up to 588 m; 7887 m; 6521 m
-    min_box_size          0 m (excl.) length 0.60 / 0.62 / 0.60 m, width 0.73 /
-    max_box_size          50 m        0.41 / 0.59 m at least; length 7.7 / 14.7 /
-                                      6.0 m, width 2.8 / 3.1 / 2.6 m at most
-    max_yaw               8 pi rad    bbox_yaw -5.2..7.4, -4.7..7.8, -4.2..10.2 rad
-    max_speed             100 m/s     23 / 23 / 14 m/s at most
-    max_scenario_id_len   64          16 hex digits
-    ====================  ==========  ==============================================
-
-Why: WOMD's positions are metres in a local frame of each scenario's map region
-(an arbitrary origin per scenario, not a global frame); 1e5 m (100 km) is more
-than a metropolitan area across and 12 times the largest value seen, and float32
-still resolves 8 mm there (1 m at 1e7). Boxes must have a positive size (WOMD has
-at least one known negative length, waymo-open-dataset issue #543, a labelling
-mistake, which :mod:`rasterkit.repair` turns into its absolute value before this
-check runs); 50 m is
-twice the longest road vehicle in the WOMD cities. WOMD headings are not wrapped to
-[-pi, pi]: a parked car's constant yaw of 10.19 rad (pi + 1.1 turns) occurs in the
-Scenario record, and steps jump by 2 pi; 8 pi allows four whole turns either way.
-100 m/s (360 km/h) is 2.5 times freeway speed.
-
-Fixed rules (no parameter): object ids of agents with a valid state are
-non-negative and unique in the scene (the parsers already refuse an id that is not
-an exact int64 integer); agent types are WOMD's codes 0..4
-(:data:`~rasterkit.scene.AGENT_TYPE_NAMES`), roadgraph types the codes Waymo's
-converter writes (:data:`~rasterkit.scene.ROADGRAPH_TYPE_NAMES`, plus 5 and 14,
-road line and road edge of unknown type, and 20, driveway, from v1.2), valid
-traffic-light states WOMD's 0..8; a scenario id is non-empty and has no control
-character (a NUL would be cut off by the store's fixed-width strings). Invalid
-states and padding slots are never looked at (WOMD pads them with -1). Roadgraph
-points and traffic-light stop points are bounded by ``max_coordinate`` too: the
-drawing clips far geometry safely, but no real map has it.
-
-Cost: a few vectorised numpy passes over the (128, 91) agent arrays and the
-roadgraph points; the first offending value is located only once a check fails.
+:func:`validate_scene` raises :class:`ImplausibleValueError` (naming the shard, record,
+field, agent, step and value) for a scene that breaks a limit of
+:class:`SceneLimits` (the judgement calls, parameters) or a fixed rule (WOMD's codes,
+unique non-negative ids, a sane scenario id); the conversion calls it on every record
+right after parsing and repairing. Specification (each limit, its default and why,
+the fixed rules, the cost): docs/user-guide.md, "Scene limits".
 """
 
 from __future__ import annotations
@@ -100,8 +51,8 @@ _CONTROL = re.compile(r"[\x00-\x1f\x7f-\x9f]")
 
 @dataclass(frozen=True)
 class SceneLimits:
-    """The limits :func:`validate_scene` checks (see the module for how each default
-    was chosen). Distances in metres, angles in radians, speeds in m/s; ``inf``
+    """The limits :func:`validate_scene` checks (docs/user-guide.md, "Scene limits", says how
+    each default was chosen). Distances in metres, angles in radians, speeds in m/s; ``inf``
     switches a maximum off.
 
     Attributes:
@@ -210,7 +161,7 @@ def validate_scene(
 ) -> None:
     """Raise :class:`ImplausibleValueError` (naming ``source``, record ``index``, the
     field, agent and value) for the first value of ``scene`` that breaks ``limits``
-    or WOMD's codes (see the module); return None for a plausible scene."""
+    or WOMD's codes (docs/user-guide.md, "Scene limits"); return None for a plausible scene."""
     error = (
         _scenario_id_error(scene.scenario_id, limits)
         or _agent_state_error(scene.agents, limits)

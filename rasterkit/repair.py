@@ -1,36 +1,10 @@
 """Repairs of the known defects of real WOMD data, made before the plausibility check.
 
-The plausibility check (:mod:`rasterkit.limits`) turns every value no real scene has
-into a bad record. Some such values are not corruption but known labelling defects
-of the real data, with one unambiguous reading: a whole shard (or, with
-``skip_bad_records``, a scene and its up to 8 targets) should not be lost for them.
-:func:`repair_scene` repairs those, and says what it did; the check then runs on the
-repaired scene, so whatever is left is a bad record as before. The table (also in
-docs/user-guide.md, "Known defects of the data"):
-
-=====================================  ==============================  ==============
-defect (at a valid state)              action                          reported as
-=====================================  ==============================  ==============
-negative box length or width           its absolute value (the same    ``negative box
-(waymo-open-dataset issue #543:        rectangle: what the authors'    length (abs)``,
-length -1.2959 in training shard       renderer and Waymo's box code   ``negative box
-00008-of-01000)                        draw)                           width (abs)``
-box size 0 or above ``max_box_size``,  the state is marked invalid     ``implausible
-|yaw| above ``max_yaw`` or a speed     (the agent's other states       state of a
-above ``max_speed``, of an agent that  stay)                           non-target
-is no sample of the record (not                                        agent
-selected)                                                              (dropped)``
-the same at a target (a sample)        none: a bad record              as before
-a value of 1e6 or more (corruption),   none: a bad record              as before
-NaN or infinite (the parsers refuse
-them), coordinates beyond
-``max_coordinate``, a bad scenario
-id, duplicate ids, unknown codes
-=====================================  ==============================  ==============
-
-Each repair is counted by the conversion: in its summary (``repaired: 1 negative box
-length (abs) in shard X record 5``), in the part's and the store's ``sources``
-entry of the shard, and in ``rasterkit info``.
+Some values that :mod:`rasterkit.limits` would refuse are known labelling defects of
+the real data with one unambiguous reading (a negative box size); :func:`repair_scene`
+repairs those and says what it did, and the check then runs on the repaired scene.
+Specification (each defect, its repair and how it is reported): docs/user-guide.md,
+"Known defects of the data".
 """
 
 from __future__ import annotations
@@ -76,7 +50,8 @@ class Repair:
 def repair_scene(
     scene: Scene, limits: SceneLimits, selection: str = "tracks_to_predict"
 ) -> tuple[Scene, list[Repair]]:
-    """``scene`` with its known defects repaired (module docstring), and the repairs;
+    """``scene`` with its known defects repaired (docs/user-guide.md, "Known
+    defects of the data"), and the repairs;
     the scene itself where there is nothing to repair. ``selection`` says which agents
     are samples (their implausible states are not dropped: they stay errors)."""
     a = scene.agents

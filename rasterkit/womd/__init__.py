@@ -1,17 +1,16 @@
-"""Reading (and synthesizing) Waymo Open Motion Dataset tf.Example shards.
+"""Reading (and synthesizing) Waymo Open Motion Dataset shards, of either record format.
 
-This package is the one place that knows the WOMD format: TFRecord framing
-(:mod:`~rasterkit.womd.tfrecord`), the tf.Example schema (:mod:`~rasterkit.womd.example_pb`),
-the feature table (:mod:`~rasterkit.womd.features`), parsing into the format-neutral
-:class:`~rasterkit.scene.Scene` (:mod:`~rasterkit.womd.tf_example`), the TensorFlow
-reference reader (:mod:`~rasterkit.womd.tf_reader`, needs ``rasterkit[tf]``) and a
-synthetic shard writer (:mod:`~rasterkit.womd.synthetic`, with the scenarios it writes
-made by :mod:`~rasterkit.womd.synthetic_scene` and :mod:`~rasterkit.womd.synthetic_map`).
-WOMD's Scenario-proto shards are read too: the Scenario schema
-(:mod:`~rasterkit.womd.scenario_pb`), parsing into the same Scene
-(:mod:`~rasterkit.womd.scenario`), format detection and one parser for both formats
-(:mod:`~rasterkit.womd.formats`), synthetic Scenario shards
-(:mod:`~rasterkit.womd.synthetic_scenario`).
+This package is the one place that knows the WOMD formats: TFRecord framing
+(:mod:`~rasterkit.womd.tfrecord`), protobuf's wire format (:mod:`~rasterkit.womd.wire`),
+the tf.Example schema and feature table (:mod:`~rasterkit.womd.example_pb`,
+:mod:`~rasterkit.womd.features`), tf.Example parsing into the format-neutral
+:class:`~rasterkit.scene.Scene` (:mod:`~rasterkit.womd.tf_example`; the TensorFlow
+reference reader :mod:`~rasterkit.womd.tf_reader` needs ``rasterkit[tf]``), the
+Scenario schema and parsing into the same Scene (:mod:`~rasterkit.womd.scenario_pb`,
+:mod:`~rasterkit.womd.scenario` and its ``scenario_*`` parts), format detection and
+one parser for both (:mod:`~rasterkit.womd.detect`, :mod:`~rasterkit.womd.formats`),
+synthetic shards of both formats (:mod:`~rasterkit.womd.synthetic` and its
+``synthetic_*`` parts). Specification: docs/womd-input.md.
 """
 
 from __future__ import annotations

@@ -1,39 +1,14 @@
-"""The compiled parts of the Scenario reader: the wire-format decoder and the agent
-slots (the map loops are in :mod:`rasterkit.womd._scenario_map`).
+"""The compiled wire-format decoder of Scenario records: :func:`decode` walks a
+serialized Scenario once and fills flat arrays (a summary row per track, rows of
+dynamic map states, lane states, map features, map points, required predictions,
+objects of interest; counts and scalar fields in ``meta``).
 
-Private to :mod:`rasterkit.womd.scenario`, which imports it on first use (numba's
-import is slow). The functions are compiled on first use and cached on disk (once
-per machine: about 25 s of CPU; loading the cache takes about a second a process).
-As numpy operations the per-scene work costs several times the tf.Example path.
-
-:func:`decode` walks a serialized ``waymo.open_dataset.Scenario`` once, with the
-protobuf wire rules (any field order, repeated fields merged, unknown fields
-skipped, packed or unpacked repeated scalars, the last value of a scalar winning,
-oneof: the last member set wins, proto2 closed enums: a value outside the enum is
-ignored), and fills flat arrays: a summary row per track (id, type, its byte range,
-state counts, validity and centre at the current step: what the slot choice
-needs), one row per dynamic map state, traffic signal lane state, map feature, map
-point, required prediction, object of interest. Then :func:`choose_slots` orders
-the tracks into agent slots and :func:`fill_slots` reads the states of the tracks
-that got one straight into the scene's arrays. Doubles travel as
-their IEEE bits (uint64), which numpy views as float64 without copying; fixed-size
-fields are read with one unaligned little-endian load (byte by byte on a big-endian
-host).
-
-Malformed input (truncated varint or field, a length past the end of its message,
-wire types 6/7, a field number 0) sets ``meta[M_ERROR]`` and stops, and so does a
-group (wire types 3/4, deprecated, never in WOMD records): the caller then asks
-protobuf, the authority on what is a valid message (and, for a valid one, decodes
-its re-serialization without unknown fields).
-Nothing here raises: a ``raise`` in these loops makes numba's code many times slower,
-so every helper returns a negative position instead and its caller passes it on.
-
-The caller owns the output arrays (and reuses them from record to record: fresh
-memory for every record costs more page faults than the decoding itself). Every
-append checks its array's capacity; every counted item takes at least two bytes of
-the record (one for an object of interest), so ``len(record) // 2 + 1`` rows always
-suffice. Object states are only skimmed by :func:`decode` (a track's states are
-read in full only if it gets a slot).
+Private to the Scenario reader, which imports it on first use
+(:mod:`rasterkit.womd.scenario_decode`); beside it :mod:`rasterkit.womd._scenario_tracks`
+(the Track summary and agent slots), :mod:`rasterkit.womd._scenario_map` (the map
+loops) and :mod:`rasterkit.womd._wire_kernels` (the wire primitives). Nothing here
+raises: malformed input sets ``meta[M_ERROR]``. Specification: docs/womd-input.md,
+"The compiled Scenario decoder".
 """
 
 from __future__ import annotations

@@ -1,25 +1,16 @@
-"""The compiled primitives of protobuf's wire format, for the numba decoders of
-Scenario records (:mod:`rasterkit.womd._scenario_wire`,
-:mod:`rasterkit.womd._scenario_tracks`): varints, tags, length-delimited values,
-fixed32/fixed64 values, skipping a field, and the casts of their bits.
+"""The compiled primitives of protobuf's wire format (varints, tags, length-delimited
+and fixed-size values, skipping a field, the casts of their bits), the one definition
+that the numba decoders of Scenario records (:mod:`rasterkit.womd._scenario_wire`,
+:mod:`rasterkit.womd._scenario_tracks`) share.
 
-Why these are not :mod:`rasterkit.womd.wire`, the pure-Python reader that format
-detection and the tf.Example scanner share: they are compiled (``numba``, through
-:mod:`rasterkit.jit`) and called only from compiled code. Called from Python one at a
-time, a compiled varint costs about twice the Python one (measured: 700 ns against
-330 ns for a two-byte varint, dispatch included), and importing numba costs a
-quarter of a second or more in every process that reads tf.Example records or
-detects a format, which never need it. They also speak another dialect: values are
-uint64 (as numba types them), and nothing raises: a ``raise`` in these loops makes
-numba's code many times slower, so every primitive returns the position :data:`BAD`
-(-1) for malformed input and its caller passes it on. The wire rules are the same
-in both: a varint has at most 10 bytes, field number 0 and wire types 3, 4, 6, 7
-are not read.
-
-Doubles and floats travel as their IEEE bits (uint64/uint32), which numpy views as
-float64/float32 without copying (:func:`as_float64`, :func:`as_float32` in compiled
-code); fixed-size fields are read with one unaligned little-endian load (byte by
-byte on a big-endian host).
+Separate from :mod:`rasterkit.womd.wire`, the pure-Python reader that format detection
+and the tf.Example scanner share, because Python callers would be slower through
+these: a compiled varint called from Python costs about twice the Python one (700 ns
+against 330 ns, measured), and numba's import (a quarter of a second or more) is a
+cost that tf.Example reading and detection never pay. Compiled code needs its own
+dialect too: uint64 values, and no ``raise`` (it makes numba's loops many times
+slower), so malformed input gives the position :data:`BAD`. Specification:
+docs/womd-input.md, "The compiled Scenario decoder".
 """
 
 from __future__ import annotations

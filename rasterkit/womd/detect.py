@@ -1,31 +1,11 @@
 """Which of WOMD's two record formats a record is, from its bytes alone.
 
-Below both readers (:mod:`rasterkit.womd.tf_example`, :mod:`rasterkit.womd.scenario`) and
-:mod:`rasterkit.womd.formats`, which reads either format: the Scenario reader uses it
-to say that a record it cannot read is a tf.Example.
+Below both readers (:mod:`rasterkit.womd.tf_example`, :mod:`rasterkit.womd.scenario`)
+and :mod:`rasterkit.womd.formats`, which reads either format: the Scenario reader
+uses it to say that a record it cannot read is a tf.Example. It looks at the first
+:data:`MAX_FIELDS` top-level wire fields only (microseconds).
 
-How detection decides (only the top-level wire fields are looked at, and at most
-the first :data:`MAX_FIELDS` of them, so it costs microseconds):
-
-* a tf.Example has one field, number 1 (``features``), length-delimited, whose
-  content begins like a ``Features`` map entry (field 1, length-delimited) or is
-  empty; it spans the whole record (or repeats, in a merged message). Any other
-  field has no place in a tf.Example.
-* a Scenario has its own top-level fields: 1 as a double (``timestamps_seconds``,
-  wire type 1; packed, wire type 2, it looks like the field of a tf.Example, but
-  its content does not begin like a map entry, and other fields follow), 2
-  ``tracks``, 5 ``scenario_id``, 7 ``dynamic_map_states``, 8 ``map_features``, 11
-  ``tracks_to_predict``, 12/13 (lidar, camera tokens) length-delimited, 4
-  ``objects_of_interest``, 6 ``sdc_track_index``, 10 ``current_time_index`` as
-  varints. One such field with its declared wire type among the first fields
-  makes the record a Scenario, provided those fields parse.
-* anything else (bytes that do not parse as protobuf fields, an empty record, a
-  message with neither shape) raises :class:`UnknownFormatError`.
-
-WOMD records of either kind always decide on their first field: a tf.Example
-record starts with its one ``features`` field, a Scenario with
-``timestamps_seconds`` (as in both real Scenario records checked) or another of
-its fields.
+Specification (how it decides): docs/womd-input.md, "Format detection".
 """
 
 from __future__ import annotations

@@ -1,20 +1,11 @@
 """The WOMD tf.Example feature description: the one table of names, dtypes and shapes.
 
-Every WOMD feature rasterkit reads is declared here, once, and both parsers use it:
-:func:`rasterkit.womd.tf_example.parse_example` (our protobuf path) and
-:func:`rasterkit.womd.tf_reader.tf_parse_example` (the TensorFlow reference path, via
-:func:`rasterkit.womd.tf_reader.tf_feature_description`, which turns this table into
-TensorFlow's). Shapes follow the official WOMD tf.Example table
-(e.g. ``state/past/x`` is ``[128, 10]``, ``roadgraph_samples/type`` is ``[N, 1]``,
-``traffic_light_state/past/state`` is ``[10, 16]``, ``scenario/id`` is ``[1]``).
-
-The only version-dependent size is the number of roadgraph samples ``N``: 20000 in
-WOMD v1.0/v1.1 and 30000 from v1.2 on. :func:`detect_version` reads it from the
-record (``len(roadgraph_samples/xyz) / 3``); an explicit version can be given instead.
-
-Checked against the real record: ``state/id`` and ``state/type`` are float lists,
-traffic-light timestamps have one value per step (not per signal), and the record
-also carries ``state/difficulty_level`` (declared optional here, default 0).
+Every WOMD feature rasterkit reads is declared here, once, and both parsers use it
+(:func:`rasterkit.womd.tf_example.parse_example` and, through
+:func:`rasterkit.womd.tf_reader.tf_feature_description`,
+:func:`rasterkit.womd.tf_reader.tf_parse_example`). The roadgraph size depends on the
+WOMD version (:func:`detect_version`). Specification: docs/womd-input.md, "The
+tf.Example feature table".
 """
 
 from __future__ import annotations

@@ -113,11 +113,12 @@ def parse_scenario(
     """Decode one WOMD Scenario record straight into a :class:`Scene`.
 
     The scene is what :func:`~rasterkit.womd.tf_example.parse_scene` gives for the
-    tf.Example Waymo's converter makes of this Scenario (module docstring).
+    tf.Example Waymo's converter makes of this Scenario (docs/womd-input.md,
+    "Scenario records").
     ``version`` (e.g. ``"1.1"``, ``"1.2"``; default :data:`DEFAULT_VERSION`) picks
     the conversion of that WOMD release (:data:`CONVERSIONS`); ``conversion`` gives
     one explicitly instead. ``source``/``index`` (shard and record position) are
-    carried into every error. Raises the errors of the module table.
+    carried into every error. Raises the errors of that section's table.
     """
     conv = conversion if conversion is not None else conversion_for(version)
     d = decode_scenario(raw, source, index)

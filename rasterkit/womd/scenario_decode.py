@@ -164,6 +164,8 @@ def decode_scenario(raw: bytes, source: str | None, index: int | None) -> Decode
 
 
 def not_a_scenario(raw: bytes, detail: str) -> str:
+    """The reason a record is not a Scenario: that it is a tf.Example, when it is one,
+    else ``detail``."""
     try:
         kind = detect_format(raw)
     except UnknownFormatError:

@@ -1,28 +1,12 @@
 """Synthetic WOMD Scenario shards: the scenes of the synthetic tf.Example writer, as
 ``waymo.open_dataset.Scenario`` protos.
 
-:mod:`rasterkit.womd.synthetic` builds each scene straight in the tf.Example layout
-(``{feature name: array}``, :func:`~rasterkit.womd.synthetic.make_features`); that
-dict is the one description of a scene, and :func:`encode_scenario` writes it as a
-Scenario, the inverse of Waymo's Scenario -> tf.Example conversion for what the
-scene model holds:
-
-* each agent slot with an id (not the -1 padding) becomes a track, in slot order,
-  with its 91 states (valid ones with every field, invalid ones ``valid: false``),
-  ``sdc_track_index``, ``tracks_to_predict`` (with ``state/difficulty_level``) and
-  ``objects_of_interest`` from the slot flags;
-* each run of valid roadgraph samples with one id becomes a map feature of that id,
-  in sample order: types 0-3 lanes, 5-13 road lines, 14-16 road edges, 17 a stop
-  sign (its first sample), 18 crosswalks, 19 speed bumps, 20 driveways (polygons,
-  their closing sample dropped: the conversion adds it back);
-* each step's valid traffic-light slots become that step's lane states, in slot
-  order; ``timestamps_seconds`` come from the traffic-light timestamps.
-
-Read back with the v1.0/v1.1 conversion (samples copied as they are, in map order),
-the Scenario gives the Scene that the tf.Example of :func:`converted_features` gives:
-the same scene with its agent slots in the converter's order and each step's valid
-traffic lights first. :func:`write_scenario_shard` writes the very scenes
-:func:`~rasterkit.womd.synthetic.write_shard` writes, as Scenarios.
+:func:`encode_scenario` writes a scene of :func:`~rasterkit.womd.synthetic.make_features`
+as a Scenario (the inverse of Waymo's conversion for what the scene model holds),
+:func:`converted_features` is the tf.Example the Scenario reads back as, and
+:func:`write_scenario_shard` writes the very scenes
+:func:`~rasterkit.womd.synthetic.write_shard` writes, as Scenarios. Specification:
+docs/womd-input.md, "Synthetic shards".
 """
 
 from __future__ import annotations

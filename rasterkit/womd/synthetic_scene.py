@@ -1,20 +1,10 @@
 """Synthetic WOMD scenarios as feature arrays, for tests and demos without the real data.
 
 :func:`make_features` returns exactly the keys, shapes and dtypes of the feature table
-(:mod:`rasterkit.womd.features`), so both parsers read its records as they read real
-WOMD. Each scenario is built around a crossing of two curved roads:
-
-* roadgraph: see :mod:`rasterkit.womd.synthetic_map`;
-* agents: 128 slots, 60-100 of them used (vehicles following lanes, parked cars,
-  pedestrians walking, cyclists), 91 steps at 10 Hz with smooth motion, tracks that
-  start late, end early, have gaps or are short; one SDC; up to 8 tracks to predict
-  (valid history, current and future); a few objects of interest;
-* traffic lights: up to 16 slots on approach lanes (``id`` = the lane's roadgraph id)
-  cycling green/yellow/red in two phase groups, some with arrow states, some lost
-  for a while.
-
-Everything is deterministic from the seed (or :class:`numpy.random.Generator`).
-Encoding and writing shards: :mod:`rasterkit.womd.synthetic`.
+(:mod:`rasterkit.womd.features`), deterministic from the seed; the roadgraph is
+:mod:`rasterkit.womd.synthetic_map`'s, encoding and writing shards
+:mod:`rasterkit.womd.synthetic`'s. What a scenario holds: docs/womd-input.md,
+"Synthetic shards".
 """
 
 from __future__ import annotations
@@ -126,7 +116,7 @@ def _agent_features(
     ground: np.ndarray,
 ) -> dict[str, np.ndarray]:
     """The ``state/*`` features of ``n_agents`` agents on ``world``, ``n_predict`` of them
-    to predict (see the module docstring)."""
+    to predict (docs/womd-input.md, "Synthetic shards")."""
     fields = {
         name: np.full((N_AGENTS, N_STEPS), -1.0, np.float32)
         for name, k in AGENT_STEP_FIELDS

@@ -1,65 +1,13 @@
 """Parse WOMD tf.Example records into feature arrays and :class:`~rasterkit.scene.Scene`.
 
-:func:`parse_example` decodes a record and converts exactly the features declared
-in :mod:`rasterkit.womd.features` to numpy arrays of the declared shape and dtype; it
-gives bit-for-bit what ``tf.io.parse_single_example`` gives with
-:func:`~rasterkit.womd.tf_reader.tf_feature_description`. :func:`scene_from_features`
-turns such a dict (from either parser) into the format-neutral scene model, and
-:func:`parse_scene` does both (converting only :data:`SCENE_FEATURES`).
+:func:`parse_example` decodes a record into exactly the features of
+:mod:`rasterkit.womd.features` (bit-for-bit what ``tf.io.parse_single_example``
+gives), :func:`scene_from_features` turns such a dict into the scene model, and
+:func:`parse_scene` does both. Only tf.Example records: Scenario records are
+:mod:`rasterkit.womd.scenario`'s.
 
-Decoding: a record in the canonical layout TensorFlow writes is walked at the wire
-level (float lists straight from the bytes, int64/bytes lists through our protobuf
-classes of :mod:`rasterkit.womd.example_pb`); any other layout (unpacked lists,
-merged messages, unknown fields, malformed bytes) is decoded by protobuf's
-``Example.FromString``, the authority on what a valid tf.Example is. Both give the
-same arrays (``decoder="protobuf"`` forces the second).
-
-Error policy. A record either gives a complete :class:`Scene` or raises a
-:class:`~rasterkit.errors.RecordError` subclass naming the shard (``source``), the
-record ``index`` and, where there is one, the feature; never a half result.
-
-===============================================  =========================================
-Problem                                          Outcome
-===============================================  =========================================
-bad CRC, truncated header or payload             ``CorruptRecordError`` (tfrecord reader);
-                                                 the rest of that shard is unreadable
-payload is not a protobuf message (or a          ``NotAnExampleError``
-feature list is malformed)
-Example with no features at all (e.g. a          ``NotAnExampleError``
-Scenario-proto shard)
-required feature absent                          ``MissingFeatureError`` (names it)
-feature holds another kind (int64 vs float)      ``FeatureKindError`` (expected vs got)
-feature has the wrong number of values,          ``FeatureLengthError`` (expected vs got)
-roadgraph size of no known version, or not
-the size of an explicit ``version``
-NaN/inf in a scene float (x, y, bbox_yaw,        ``FeatureValueError`` (names the feature,
-length, width, velocity_x/y) of a VALID agent    agent slot and step)
-state, in x/y of a VALID roadgraph sample, or
-in x/y of a VALID traffic-light state
-NaN/inf id or type of an agent with a valid      ``FeatureValueError`` (names the
-step, or one that is not an integer or not       feature and agent slot): a cast would
-within int64 (1.5, 2.5, 1e20, 2**63)             change it
-``scenario/id`` not UTF-8                        ``FeatureValueError``
-NaN/inf/-1 padding in INVALID entries            ignored (kept as-is; consult ``valid``)
-non-finite values of features the scene does     ignored (z, height, speed, vel_yaw, dir,
-not use                                          timestamps are parsed, not checked)
-``state/difficulty_level`` absent                filled with 0 (as TF's default_value)
-extra features not in the table                  ignored
-empty roadgraph (all samples invalid, or all     ``Roadgraph.empty()``, not an error
--1 as on WOMD test records)
-no valid traffic light                           all-invalid ``TrafficLights`` (91, 16)
-no agent to predict / none valid at current      a normal Scene; sample selection decides
-agent type unset/other, flags outside {0, 1}     kept; a flag counts as set when > 0
-===============================================  =========================================
-
-Agents keep all 128 WOMD slots (slot order of the record, padding slots included)
-so that slot indices match the TF features; ids and types of never-valid padding
-slots that are not integers int64 holds exactly (NaN, 1.5, 1e20) become -1.
-
-Values that parse but no real scene has (a target at x = 1e30, a box of 0 m, a yaw
-of 1e30, duplicate ids, a type outside WOMD's codes, a scenario id with a NUL) are
-:func:`rasterkit.limits.validate_scene`'s to reject; the conversion calls it on
-every scene.
+Specification (decoding, the error policy and its table, agent slots):
+docs/womd-input.md, "tf.Example records".
 """
 
 from __future__ import annotations
@@ -368,7 +316,8 @@ def parse_example(
     ``source``/``index`` only locate errors. ``names`` limits the conversion (and the
     result) to those features; every declared feature is still checked for presence,
     kind and length. ``decoder="protobuf"`` forces ``Example.FromString`` instead of
-    the wire scanner (same result). Raises the errors of the module table.
+    the wire scanner (same result). Raises the errors of the table in
+    docs/womd-input.md, "tf.Example records".
     """
     features = _features_of(raw, decoder, source, index)
     try:
@@ -610,7 +559,8 @@ def scene_from_features(
     Agents: past(10) + current(1) + future(80) -> 91 steps, all 128 slots. Roadgraph:
     valid samples only, grouped by id (stable, sample order kept), polylines sorted
     by id, each typed by its first sample, x/y only. Traffic lights: (91, S).
-    Raises :class:`FeatureValueError` for NaN/inf in valid states (see the module table).
+    Raises :class:`FeatureValueError` for NaN/inf in valid states (docs/womd-input.md,
+    "tf.Example records").
     """
     return Scene(
         scenario_id=_scenario_id(features, source, index),

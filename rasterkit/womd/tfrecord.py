@@ -1,21 +1,10 @@
 """TFRecord framing: resolve inputs, stream records, count them, index and read them at
 random (:func:`record_offsets`, :func:`read_record_at`), write shards.
 
-A TFRecord file is a sequence of records, each framed as::
-
-    uint64 length (little endian)
-    uint32 masked_crc32c(length bytes)
-    bytes  payload[length]
-    uint32 masked_crc32c(payload)
-
-with ``masked(crc) = ((crc >> 15) | (crc << 17)) + 0xa282ead8 (mod 2**32)``.
-
-Sources are local paths or fsspec URLs (``gs://``, ``s3://``, ``memory://``,
-``file://``...); URLs are opened through fsspec, local paths with :func:`open`.
-Reading streams record by record (a shard is never loaded whole). CRCs are checked
-by default; a bad CRC or a truncated record raises
-:class:`~rasterkit.errors.CorruptRecordError` naming the source and record index,
-after which the rest of that shard cannot be trusted and iteration stops.
+Sources are local paths or fsspec URLs; a bad CRC or a truncated record raises
+:class:`~rasterkit.errors.CorruptRecordError` naming the source and record index.
+Specification (the framing, sources, CRC checks): docs/womd-input.md, "TFRecord
+framing".
 """
 
 from __future__ import annotations
