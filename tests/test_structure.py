@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import ast
 import json
+import re
 import subprocess
 import sys
 from collections.abc import Mapping
@@ -291,3 +292,42 @@ def test_no_module_is_over_the_limit() -> None:
         if (n := len(path.read_text().splitlines())) > MAX_MODULE_LINES
     }
     assert long == {}, f"over {MAX_MODULE_LINES} lines: {long}"
+
+
+def readme_layout_files() -> tuple[set[str], list[str]]:
+    """The files the README's layout table names (paths relative to the repository; a
+    bare name continues the folder of the path before it in its cell, ``*`` globs),
+    and the names that match no file."""
+    text = (REPO / "README.md").read_text()
+    table = text.split("## Layout", 1)[1].split("\n## ", 1)[0]
+    named: set[str] = set()
+    unmatched = []
+    for row in (line for line in table.splitlines() if line.startswith("| ")):
+        folder = None
+        for token in re.findall(r"`([^`]+)`", row.split("|")[2]):
+            if "://" in token or not token.endswith((".py", "/")):
+                continue
+            if "/" in token:
+                folder = token if token.endswith("/") else token.rpartition("/")[0] + "/"
+                if token.endswith("/"):
+                    continue
+                path = token
+            else:
+                path = f"{folder}{token}"
+            hits = {str(p.relative_to(REPO)) for p in REPO.glob(path)}
+            named |= hits
+            if not hits:
+                unmatched.append(path)
+    return named, unmatched
+
+
+def test_the_readme_layout_table_matches_the_files() -> None:
+    named, unmatched = readme_layout_files()
+    assert unmatched == [], "the README's layout table names files that do not exist"
+    every = {
+        str(p.relative_to(REPO))
+        for folder in FOLDERS.values()
+        for p in (REPO / folder).rglob("*.py")
+        if p.name not in ("__init__.py", "__main__.py")
+    }
+    assert sorted(every - named) == [], "modules the README's layout table does not name"
