@@ -1,33 +1,12 @@
 """Conversion orchestration: WOMD shards -> one rasterkit store.
 
-One input shard is one unit of work (:func:`convert_shard`), run by an
-:mod:`executor <rasterkit.executors>`: it reads, parses and rasterizes the shard's
-records and streams the samples into its own store part, committed atomically at
-the end. The coordinator (:func:`convert`) creates the store, skips the parts a
-resumed run already has, and records each committed part with its provenance in
-the store's attributes, so an interrupted run resumes where it stopped and ends
-with the same store as an uninterrupted one.
+:func:`convert` is the coordinator (creates or resumes the store, runs the shards on an
+:mod:`executor <rasterkit.executors>`, records each committed part with its provenance);
+:func:`convert_shard` is one unit of work: one input shard into one store part,
+committed atomically at the end. Options: :class:`ConvertOptions`.
 
-Shards hold tf.Example or Scenario records (``input_format``; ``auto`` detects each
-shard's format on its first record and holds the shard to it:
-:class:`~rasterkit.womd.formats.ShardFormat`); both parse into the same scene.
-
-Bad input (see docs/user-guide.md):
-
-========================================  ===========================================
-problem                                   what happens
-========================================  ===========================================
-broken framing (CRC, truncation)          the shard fails, naming shard and record;
-                                          its part is not written
-bad record (not an Example or Scenario,   fails the shard by default; with
-of the other format than its shard's,     ``skip_bad_records`` it is skipped and
-missing feature or field, wrong length,   counted by reason
-NaN/inf; a value beyond the scene limits
-of :mod:`rasterkit.validate`)
-empty roadgraph                           not an error: the map channels stay empty
-scene with no agent to predict            skipped and counted
-selected agent invalid at current step    skipped and counted
-========================================  ===========================================
+Specification: docs/user-guide.md, "Interruptions and resume" and "Bad input"
+(tf.Example or Scenario input: "tf.Example or Scenario shards").
 """
 
 from __future__ import annotations

@@ -1,41 +1,11 @@
 """Run shard tasks on a Dask cluster (``rasterkit convert --scheduler ...``).
 
-:class:`DaskExecutor` is an :class:`~rasterkit.executors.Executor`: the coordinator
-(:func:`rasterkit.convert.convert`) stays in the calling process and submits the
-same per-shard task it runs locally, one Dask task per input shard. Workers write
-their store parts themselves, so the output must be a location every worker can
-reach (a shared filesystem path or a ``gs://`` / ``s3://`` URL; see
-docs/scaling.md).
+:class:`DaskExecutor` is an :class:`~rasterkit.executors.Executor` that submits the
+conversion's per-shard task as one Dask task per input shard; workers write their store
+parts themselves, so the output must be reachable by every worker. Dask is optional:
+``pip install 'rasterkit[dask]'``.
 
-Fault tolerance comes from two layers. A part becomes visible only when its writer
-commits it (tmp directory renamed into place, or the part group's ``zarr.json``
-written last), so a worker that dies mid-shard leaves nothing a reader sees. Dask then
-reruns the task: a task whose worker died is rescheduled on another worker (up to
-``distributed.scheduler.allowed-failures`` deaths, then it fails with
-``KilledWorker``), and a task that raised an unexpected exception (I/O, memory) is
-retried ``retries`` times. Errors in the input itself (:class:`RasterkitError`:
-a corrupt record, a bad store) are deterministic, so they are reported at once,
-not retried.
-
-Progress: each attempt of a task sends its ``report`` events to the client as Dask
-events (``Worker.log_event`` on a topic of this run, ``Client.subscribe_topic``
-here). Events are counted per attempt; when a retry starts, what the dead attempt
-reported is taken back (an event with negated counts), and when a task finishes the
-part of its counts whose events did not arrive yet is sent, so the totals that
-reach ``on_progress`` equal those of a run without failures.
-
-Stopping (``stop``, e.g. Ctrl-C) works as for local workers: every worker is told that
-the run stopped, so tasks that have not started end at once, and a task that is
-executing ends without committing at its next report or right before it commits
-(:func:`~rasterkit.executors.check_coordinator`); tasks that finish meanwhile are
-yielded, so their parts are recorded. What has not ended within
-:data:`~rasterkit.executors.STOP_GRACE_SECONDS` (or at once on a second request) is
-cancelled, and the run waits for those tasks to end before the client (and a local
-cluster) closes. When the client itself dies, the scheduler cancels its tasks, which
-see it the same way, so they do not commit either, and the worker processes of a
-``local:N`` cluster exit with it.
-
-Dask is optional: ``pip install 'rasterkit[dask]'``.
+Specification: docs/scaling.md, "How the Dask executor works" (and "What survives what").
 """
 
 from __future__ import annotations

@@ -1,29 +1,11 @@
 """Where shard tasks run: the executor seam of the conversion.
 
-An executor runs a picklable, module-level function ``fn(task, report)`` over
-tasks and yields ``(task, outcome)`` pairs as tasks finish, in completion order;
-``outcome`` is the function's result or the exception it raised. ``report`` is a
-callable the function may call with small progress dicts; the executor forwards
-them to ``on_progress`` in the calling process. The conversion never depends on
-where tasks run, so a cluster executor (Dask) slots in beside the local ones.
+:class:`Executor` is the interface (``fn(task, report)`` over tasks, ``(task, outcome)``
+pairs in completion order); the local executors live here, the Dask one in
+:mod:`rasterkit.dask_executor`. :class:`StopRequest`, :func:`stop_on_signals`,
+:class:`TaskStopped` and :func:`check_coordinator` stop a run early.
 
-Stopping early and lifetimes (docs/user-guide.md, "Interruptions and resume"):
-
-* ``stop``, a :class:`StopRequest` (set on Ctrl-C or SIGTERM while
-  :func:`stop_on_signals` is active), asks a run to end early: no task starts any more,
-  and a running task is stopped at its next ``report`` call, which raises
-  :class:`TaskStopped` inside it (the conversion's part writer then removes what the
-  task wrote). Tasks that finish in the meantime are still yielded; stopped ones are
-  not. A second request ends the running tasks at once.
-* Local worker processes never outlive their coordinator (the process running the
-  executor). Each holds the read end of a pipe (the *lifeline*) whose write end only
-  the coordinator has: a thread in the worker exits the process at its EOF. On Linux the
-  kernel also kills the workers (``PR_SET_PDEATHSIG``) when their parent, the
-  forkserver, exits, which it does at once when the coordinator dies (and which itself
-  has the same death signal). A task calls :func:`check_coordinator` right before it
-  commits, so a worker whose coordinator is gone does not commit.
-* Workers ignore SIGINT and SIGTERM (:data:`STOP_SIGNALS`): Ctrl-C reaches the whole
-  process group, as a scheduler's SIGTERM may, and the coordinator decides what happens.
+Specification: docs/scaling.md, "The executor interface".
 """
 
 from __future__ import annotations

@@ -1,23 +1,11 @@
 """A test file system that behaves like an object store: every request waits a set
 latency and is counted by kind.
 
-``latency:///abs/path`` is an fsspec file system over the local disk (or, with
-``latency-memory://``, over fsspec's memory file system) for the tests and the
-benchmarks (``benchmarks/scale.py``). It is registered through the ``fsspec.specs``
-entry point, so worker processes find it too. It models what matters of a bucket:
+:class:`LatencyFileSystem` (``latency://``) and :class:`MemoryLatencyFileSystem`
+(``latency-memory://``) are for the tests and ``benchmarks/scale.py``; :data:`COUNTS`
+holds the requests counted.
 
-* each request (a listing, a metadata lookup, a read of one object or one byte
-  range, a write of one object, a batch of deletes) costs :attr:`LatencyFileSystem.
-  latency` seconds and is counted in :data:`COUNTS` by kind (``list``, ``info``,
-  ``read``, ``write``, ``delete``);
-* the batched calls (``cat`` of several paths, ``cat_ranges``, ``pipe`` of several
-  objects) run their requests concurrently (up to :attr:`LatencyFileSystem.
-  concurrency` in flight), as s3fs and gcsfs do, so latency overlaps;
-* there is no rename and no directory: a store on it takes rasterkit's object-store
-  paths, never the local fast paths.
-
-The latency defaults to ``RASTERKIT_LATENCY_MS`` milliseconds (0 if unset), read when
-the module is imported, so worker processes inherit it through the environment.
+Specification: docs/performance.md, "The latency test file system".
 """
 
 from __future__ import annotations

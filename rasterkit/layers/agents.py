@@ -1,21 +1,10 @@
 """Agent box layers: the target's own history and all other agents, one mask per step.
 
-Channel ``t`` of ``n_steps`` holds the filled boxes of the agents valid at history
-step ``t`` (the first channel is the oldest step, the last the current one), value
-``value`` on background 0. Box corners of every agent at every history step are
-computed once per scene in world coordinates; each target then transforms them in
-one pass.
+:class:`TargetHistoryLayer` and :class:`OtherAgentsLayer` fill the agents' boxes, one
+channel per history step, with the ``coverage`` (compiled) or ``opencv`` (the authors')
+fill rule; far and huge boxes are clipped first (:mod:`rasterkit.layers.clip`).
 
-Two fill rules (``fill``): ``coverage`` (default) sets every pixel a box touches,
-with a compiled scan-line loop (:func:`~rasterkit.layers.draw.fill_parallelograms`);
-``opencv`` is the authors' renderer, OpenCV ``fillPoly`` on fixed-point corners
-truncated towards zero, kept for the reference preset. OpenCV fills several
-polygons of one call with the even-odd rule, so that path groups overlapping boxes
-into separate calls (a per-scene overlap test) and draws parked agents once.
-
-Both fills draw boxes of any size at any distance: a box reaching far outside the
-raster is rebuilt from its centre and half-axes and clipped to the raster first
-(:mod:`rasterkit.layers.clip`); one that covers the whole raster fills its channel.
+Specification: docs/user-guide.md, "The built-in layers" (and "Far and huge geometry").
 """
 
 from __future__ import annotations

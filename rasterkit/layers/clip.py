@@ -1,30 +1,10 @@
 """Clipping of far and huge geometry, so that any finite input draws safely and cheaply.
 
-Drawing is only as good as the numbers it is given. OpenCV takes int32 fixed-point
-coordinates, which overflow for a point more than about 3.2e6 m from the target
-(1.3125 px/m, 9 sub-pixel bits); its polygon fill walks every scan line between a
-polygon's top and bottom, which takes milliseconds for a box a million metres tall;
-and in float64 a box's corners lose its centre next to a 1e30 m half-length. The map
-and agent layers therefore check each target's coordinates against a generous
-*safe* rectangle around the raster, at next to no cost: the bounds of a scene's
-points (:func:`world_bounds`, once per scene) show for most targets that every point
-is in range (:func:`surely_inside`, a few scalar operations); only where they do not
-does the target's own check (:func:`inside`) run, and only what lies outside goes
-through these functions:
+:func:`world_bounds` (once per scene), :func:`surely_inside` and :func:`inside` decide
+whether a target needs clipping at all; :func:`clip_polylines` and :func:`clip_boxes`
+clip what lies outside a safe rectangle around the raster, leaving the rest untouched.
 
-* polylines (:func:`clip_polylines`): every segment with an endpoint outside the
-  safe rectangle is clipped to a clip rectangle (Liang-Barsky, in float64); an
-  endpoint inside the clip rectangle is kept bit for bit and a moved endpoint is
-  computed from the other end of the segment, so the line through the raster stays
-  where it was.
-* boxes (:func:`clip_boxes`): a box with a corner outside the safe rectangle is
-  rebuilt from its centre and half-axes and cut down to the part of it between the
-  raster's extremes along the box's own axes: a parallelogram again, at most about
-  the raster's size, holding every point of the box near the raster.
-
-Geometry inside the safe rectangle is never touched, so the pixels of real scenes do
-not change. Rectangles are ``(x0, y0, x1, y1)`` in the units of the coordinates
-(float pixels or fixed-point units).
+Specification: docs/user-guide.md, "Far and huge geometry".
 """
 
 from __future__ import annotations

@@ -1,34 +1,11 @@
 """The map layers: roadgraph polylines and traffic-light states in 3 channels.
 
-Two layers, two renderers of the same data:
+Two layers, two renderers of the same data, sharing :class:`_MapLayer`:
+:class:`RoadmapLayer` (``roadmap``, the default preset's semantic map) and
+:class:`ReferenceRoadmapLayer` (``roadmap_reference``, the MotionCNN authors' renderer).
 
-``roadmap`` (:class:`RoadmapLayer`, the default preset's)
-    Three channels that carry distinct information on background 0: ``lanes``
-    (lane centrelines by lane type), ``boundaries`` (road lines and road edges by
-    type) and ``control`` (crosswalks and speed bumps as closed polygons, stop signs
-    as filled disks, and lanes under a traffic light at the current step, valued
-    by its state with red > yellow > green > unknown). Overlaps inside a channel
-    are resolved by a fixed class order, not by roadgraph id.
-``roadmap_reference`` (:class:`ReferenceRoadmapLayer`, the reference preset's)
-    The MotionCNN authors' renderer, quirks included: background 255, one open
-    polyline per roadgraph id drawn in increasing id order, colour
-    ``(linspace(1, 255, 21).astype(uint8)[type], 0, 0)``; lanes named by a valid
-    current traffic light take red (255, 0, 0), yellow (255, 211, 0) or green
-    (0, 255, 0), red winning over yellow over green; unknown states change nothing.
-    Channels ``map_r``, ``map_g``, ``map_b``. It takes no parameters.
-
-Stores written before the two were separate layers name the reference renderer
-``roadmap`` with the parameter ``style=reference``; :meth:`rasterkit.presets.LayerSpec.from_dict`
-reads that as ``roadmap_reference``.
-
-Both share :class:`_MapLayer`: the roadgraph is grouped by id once per scene (in
-the scene model) and turned into draw lists (:meth:`_MapLayer.prepare`); each
-target transforms all points in one pass and culls polylines outside the image;
-segments that reach far outside it are clipped first (:mod:`rasterkit.layers.clip`).
-The semantic layer then draws each channel's polylines in one compiled call
-(:func:`~rasterkit.layers.draw.draw_polylines`: 1-pixel 8-connected lines on the
-sub-pixel geometry); the reference layer hands runs of equal colour to OpenCV, as
-the authors' renderer does.
+Specification: docs/user-guide.md, "The built-in layers" (and "Presets and what they
+draw", "Older stores").
 """
 
 from __future__ import annotations

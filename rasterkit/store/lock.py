@@ -1,26 +1,11 @@
 """One writer per store: the lock a conversion holds on its output while it runs.
 
-The lock is a small JSON file beside the store, ``OUTPUT.zarr.lock`` (not inside it:
-zarr-python warns about keys it does not know inside a group), naming the conversion
-that holds it: host, pid, start time, command, and a token of its own. A second
-conversion into the same output is refused with :class:`StoreLockedError`, whose
-message names the first.
+The lock file is ``OUTPUT.zarr.lock`` beside the store (``.rasterkit.lock`` inside a
+store at a bucket's root); a second conversion is refused with :class:`StoreLockedError`.
+``flock`` on local paths; elsewhere an exclusive create, a heartbeat every
+:data:`HEARTBEAT_SECONDS` and takeover after :data:`STALE_SECONDS`.
 
-* Local paths: the file is locked with ``fcntl.flock``, which the kernel releases
-  when the holding process ends, however it ends; so the lock of a killed run never
-  blocks the next run, which takes it over (with a warning naming the dead run). The
-  holder removes the file when it is done.
-* Elsewhere (object stores, ``memory://``, local file systems without ``flock``) the
-  file is created only if absent (``O_EXCL`` locally; on object stores an exclusive
-  create, ``mode="xb"``, which is atomic where the file system makes it a conditional
-  write, as s3fs, gcsfs and adlfs do; "absent, then written" on one that cannot, where
-  two runs started at the same moment may both go ahead; read back either way). Its
-  holder rewrites it every :data:`HEARTBEAT_SECONDS`. A lock is stale, and taken over,
-  if its holder is a dead process on this host or if it was not refreshed for
-  :data:`STALE_SECONDS` (a run on another host that died).
-
-For a store at the root of a bucket, where there is no "beside", the lock is the key
-``.rasterkit.lock`` inside the store.
+Specification: docs/store-format.md, "The writer's lock".
 """
 
 from __future__ import annotations

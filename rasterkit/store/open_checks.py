@@ -1,23 +1,12 @@
 """What a store must hold, checked when it is opened and when a part is first read.
 
-Two checks keep a damaged store from reading as a smaller or zero-filled one, at a
-cost that does not grow with the number of parts:
+:func:`open_parts` compares a finalized store's recorded parts with one listing of
+``parts/`` (an unfinalized one opens with an :class:`UnfinalizedStoreWarning`);
+:func:`check_marker` checks a part's commit marker at its first read. Both raise
+:class:`DamagedStoreError`. The full byte check is
+:func:`rasterkit.store.verify.verify_store`.
 
-* **At open** (:func:`open_parts`), a finalized store's recorded parts (the root's
-  ``parts`` list: name, samples, scenes) are compared with one listing of ``parts/``
-  and with its ``totals``: a recorded part without a directory, or a committed part
-  the root did not record, fails the open with :class:`DamagedStoreError` naming the
-  parts and the repair. A store that is not finalized (a conversion is running or
-  was interrupted, so parts legitimately appear) opens with its committed parts on
-  storage and an :class:`UnfinalizedStoreWarning`.
-* **At a part's first read** (:func:`check_marker`), the part's commit marker, read
-  together with its small fields, must say complete with the recorded counts; every
-  other file says itself that it is missing when it is read (a chunk is never read
-  through zarr without its presence known, so zarr's fill value never stands in for
-  a lost chunk).
-
-The full check of every byte against the per-part manifest is
-:func:`rasterkit.store.verify.verify_store` (``rasterkit verify``).
+Specification: docs/store-format.md, "Damage: what open, reads and verify check".
 """
 
 from __future__ import annotations

@@ -1,17 +1,13 @@
 """Reading one committed part: its small fields, scenes and rasters.
 
 :class:`PartReader` is the per-part handle the reader (:class:`~rasterkit.store.Store`)
-keeps: the part's small per-sample and per-scene fields (two record objects, fetched
-together with the commit marker on first use, in one batch for many parts), the
-sharded ground truth (through zarr) and its :class:`PartRasters`, which reads rasters
-straight from the shard files with the direct decoder (:mod:`rasterkit.store.chunks`),
-caching parsed shard indices; local reads go through the store-wide
-:class:`OpenFiles` cache of file descriptors, fsspec reads through batched
-``cat_ranges``. Handles belong to one process; the reader makes new ones after a fork.
+keeps; its :class:`PartRasters` reads rasters straight from the shard files with the
+direct decoder (:mod:`rasterkit.store.chunks`), local files through the store-wide
+:class:`OpenFiles` cache of descriptors. Whatever is missing or does not decode raises
+:class:`~rasterkit.store.open_checks.DamagedStoreError`.
 
-Whatever is missing, other than the root recorded, or does not decode raises
-:class:`~rasterkit.store.open_checks.DamagedStoreError` naming the part, the array and,
-for rasters, the shard: reads never return zarr's fill value for a lost chunk.
+Specification: docs/store-format.md, "Reading" and "Damage: what open, reads and verify
+check".
 """
 
 from __future__ import annotations

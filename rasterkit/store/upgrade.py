@@ -1,16 +1,9 @@
 """Bringing a store of format 1 up to format 2 in place (``rasterkit upgrade``).
 
-Format 1 kept each small field of a part in an array of its own (about 40 files a
-part, one request each on an object store); format 2 packs them into the part's two
-record arrays (docs/store-format.md). The rasters and the sharded ground truth are
-the same in both, so an upgrade rewrites only the small fields: per part it reads
-the old arrays (through zarr), writes the two record arrays, then the part's new
-commit marker (with its record layouts and a manifest of every file), then removes
-the old arrays. The root's ``format_version`` changes last, once every part is done.
+:func:`upgrade_store` rewrites each part's small fields as the two record arrays and
+keeps the rasters and ground truth; a killed upgrade is continued by running it again.
 
-A killed upgrade leaves a store that format 1 readers no longer read but that
-``upgrade`` continues: parts whose marker already has record layouts are skipped
-(their old arrays, if still there, are removed).
+Specification: docs/store-format.md, "Format 1 and `rasterkit upgrade`".
 """
 
 from __future__ import annotations

@@ -1,24 +1,11 @@
 """Checksums of every file of a part, and the full check of a store (``rasterkit verify``).
 
-**Manifest.** When a part is committed, its group ``zarr.json`` records the size and
-crc32c of every other file of the part (the raster shards, each array's
-``zarr.json`` and chunks), computed from the bytes the writer holds anyway::
+The part manifest (size and crc32c of every other file of a part) is built at commit;
+:func:`verify_store` reads every file of every committed part against it and returns a
+:class:`VerifyReport`.
 
-    "manifest": {
-      "checksum": "crc32c",
-      "files": {"raster/c/0/0/0/0": "3604412 8c1f0a2e", "raster/zarr.json": "1209 ...", ...}
-    }
-
-Keys are relative to the part's directory, values ``"<size in bytes> <crc32c as 8
-lowercase hex digits>"`` (the Castagnoli CRC that zarr's ``crc32c`` codec uses). One
-string per file keeps the part's ``zarr.json`` small (a part's first read parses
-it). The part's own ``zarr.json`` cannot list itself: its content is checked by the
-commit rule and the first-read check instead (:mod:`rasterkit.store.open_checks`).
-
-**Verify.** :func:`verify_store` compares the committed parts on storage with the
-root attributes, then reads every file of every committed part: present, of the
-recorded size, with the recorded crc32c, and each array's ``zarr.json`` against the
-part's counts. One listing per part, then one read per file (batched on fsspec).
+Specification: docs/store-format.md, "Checksums: the part manifest" and "Damage: what
+open, reads and verify check".
 """
 
 from __future__ import annotations
