@@ -1,16 +1,11 @@
 """The inputs of the ``motioncnn`` commands that read samples and predictions.
 
-Each works on a converted store or on TFRecord shards rasterized on the fly, and (for
-``evaluate``, ``submit``, ``visualize``) on the predictions made on them: ``--store``
-(one store, or shards: paths, globs, directories, fsspec URLs; repeatable for shards),
-the conversion's options for shards (:func:`shard_options`: ``--preset``, ``--layers``,
-``--param``, ``--select``, ``--limit``, ``--womd-version``, ``--input-format``,
-``--skip-bad-records``, ``--scene-limit``, declared once in
-:class:`~rasterkit.presets.SpecOptions` and
-:class:`~rasterkit.reading.ConvertOptions`) and ``--predictions`` (the ``.npz`` that
-``motioncnn predict`` writes, or any model's predictions with the same keys) are declared
-here once, with the functions that open them; :func:`load_predictions` is also where
-``evaluate --checkpoint`` predicts first.
+``--store`` (a store, or TFRecord shards), the conversion's options for shards
+(:data:`shard_options`) and ``--predictions`` are declared here once, with the functions
+that open them; :func:`load_predictions` is also where ``evaluate --checkpoint`` predicts
+first.
+
+Specification: docs/model.md, "Training from TFRecord shards" and "The predictions file".
 """
 
 from __future__ import annotations

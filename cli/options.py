@@ -2,17 +2,12 @@
 from an option dataclass.
 
 :func:`config_options` turns every field of a dataclass declared with
-:func:`rasterkit.options.option` (:class:`~motioncnn_model.config.TrainConfig`,
-:class:`~rasterkit.reading.ConvertOptions`) into a click option: the flag is the field
-name with ``-`` for ``_`` (or the declared ``flag``), the type, default and bounds come
-from the field, the help from its declaration. A ``bool`` defaulting to ``False`` is a
-plain flag; one defaulting to ``True`` or ``None`` is a ``--x/--no-x`` pair; a list is
-a repeatable option. The click parameter names are the field names, so
-:func:`config_values` maps the command's arguments back to field values.
+:func:`rasterkit.options.option` into a click option and :func:`config_values` maps the
+arguments back; the other decorators are the shared options (``-o/--out``, ``--device``,
+``--workers``, ``--batch-size``). This module imports no torch: ``motioncnn --help``
+stays fast.
 
-The other decorators are the options several commands share: ``-o/--out`` (every
-command that writes a file or directory), ``--device``, ``--workers``, ``--batch-size``.
-This module imports no torch: ``motioncnn --help`` stays fast.
+Specification: docs/model.md, "Training" (the paragraph on how options are declared).
 """
 
 from __future__ import annotations

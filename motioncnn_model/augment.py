@@ -1,20 +1,11 @@
 """Per-sample random numbers that are pure functions of (seed, epoch, sample), and the
 agent-frame augmentation drawn from them.
 
-:func:`uniform` is the counter-based generator behind every augmentation: the mirror
-flip of :class:`~motioncnn_model.loader.BatchLoader` (stream 0) and the frame
-augmentation here (streams 1-3). No RNG state is kept, so a resumed run, a run on any
-number of ranks or loader workers, and a run with any batch size draw the same numbers
-for the same sample in the same epoch.
+:func:`uniform` is the counter-based generator behind every augmentation;
+:class:`FrameAugment` turns and shifts the agent frames of samples rasterized in the
+loader (TFRecord shard input).
 
-:class:`FrameAugment` is the augmentation a stored raster cannot give, for samples that
-are rasterized in the loader (TFRecord shard input): each sample's agent frame is
-turned by an angle uniform in ``[-rotate_deg, rotate_deg]`` and its origin moved by a
-shift uniform in ``[-shift_m, shift_m]`` along each axis of the target's own frame
-(:meth:`rasterkit.frame.AgentFrame.moved`). The raster, the history and the future
-targets are then all drawn from the moved frame by the conversion's code, so they
-agree; the frame's ``current_xy`` and ``yaw`` travel with the batch, and
-``R(yaw) local + current_xy`` maps the targets (and predictions) back to the world.
+Specification: docs/model.md, "Augmentation that a store cannot give".
 """
 
 from __future__ import annotations

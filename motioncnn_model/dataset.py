@@ -1,34 +1,12 @@
 """The datasets: samples by global index, from stores or from TFRecord shards.
 
-:class:`SampleDataset`
-    The one interface the trainer, :func:`~motioncnn_model.predict.predict` and
-    :class:`~motioncnn_model.loader.BatchLoader` use, whatever the samples come from:
-    ``len``, ``ds[i]`` (``raster`` (C, H, W) ``torch.uint8``, never converted to float
-    on the CPU, ``future_xy`` (80, 2) float32 in the agent frame, ``future_valid`` (80,)
-    bool, ``index``: the global index), :attr:`~SampleDataset.fields` (targets and
-    :data:`META_FIELDS` of every sample), :attr:`~SampleDataset.rasters` (what loader
-    workers read rasters with), the raster shape, channels and spec,
-    :meth:`~SampleDataset.provenance` and :meth:`~SampleDataset.sample_groups`, and the
-    deterministic subsets :meth:`~SampleDataset.subset`, :meth:`~SampleDataset.subsample`
-    and :meth:`~SampleDataset.split` (``by="scenario"`` keeps a scenario's samples on one
-    side). A subclass says where samples come from; everything else is shared here.
+:class:`SampleDataset` is the one interface the trainer, the predictor and the loader
+use; :class:`StoreDataset` is its store-backed kind (one or several stores, concatenated)
+and :class:`StoreRasters` what travels to loader workers.
+(:class:`~motioncnn_model.shard_dataset.ShardDataset` is the shard-backed kind;
+:func:`motioncnn_model.inputs.open_dataset` opens either from paths.)
 
-:class:`StoreDataset`
-    Samples of one or several rasterkit stores, concatenated in the order given.
-    (:class:`~motioncnn_model.shard_dataset.ShardDataset` is the other kind: TFRecord
-    shards rasterized in the loader; :func:`motioncnn_model.inputs.open_dataset` opens
-    either from paths.)
-
-:class:`StoreRasters`
-    The rasters of the concatenated stores by global index, decoded
-    (:meth:`~StoreRasters.read`) or, for a loader that decodes elsewhere than it
-    reads, as the stores' compressed chunks (:meth:`~StoreRasters.fetch_compressed`,
-    :meth:`~StoreRasters.decode_compressed`, over
-    :meth:`rasterkit.store.Store.compressed_rasters`). It is what travels to loader
-    worker processes: the stores and their offsets, no fields.
-
-Workers open the stores lazily: a :class:`rasterkit.store.Store` pickles without file
-handles and re-opens after a fork, so no zarr or file handle crosses a process boundary.
+Specification: docs/model.md, "The loader" (its paragraph "The dataset interface").
 """
 
 from __future__ import annotations

@@ -1,37 +1,9 @@
 """The MotionCNN loss: NLL of a mixture of K unit-covariance 2-D Gaussians.
 
-For one sample with confidence logits ``c`` (K,), predicted trajectories ``p`` (K, T, 2),
-ground truth ``g`` (T, 2) and validity ``v`` (T,)::
+:func:`mixture_nll` is the loss; ``normalize="none"`` (the default, the authors' sum) or
+``"valid_steps"``, and ``include_constant`` for the exact negative log-likelihood.
 
-    sse_k = sum_t v_t * ||g_t - p_kt||^2
-    nll   = -logsumexp_k( log_softmax(c)_k - 0.5 * sse_k )            (normalize="none")
-
-which is the authors' formula (their code: the mean over the batch of
-``-logsumexp_k(log_softmax(conf)_k - 0.5 * sum_t sum_xy ((gt - pred_k) * avail)^2)``).
-The logsumexp keeps it finite for any error size; invalid steps are masked with
-``where`` (not multiplied), so garbage (even NaN) in invalid ground truth never leaks
-into the loss or its gradients.
-
-``include_constant=True`` adds the Gaussian normalisation, ``log(2 pi)`` per valid step,
-making the value the exact negative log-likelihood (it does not change gradients).
-
-``normalize="valid_steps"`` divides each mode's log-likelihood by the sample's number of
-valid steps ``n`` before the logsumexp::
-
-    nll   = -logsumexp_k( log_softmax(c)_k - 0.5 * sse_k / n )
-
-i.e. a per-step mean error, equivalent to scaling the covariance by ``n``: samples with
-short valid futures weigh as much as full ones and the mode posterior gets softer.
-
-**Default: ``normalize="none"``**, the authors' unnormalised sum. It is the objective that
-produced the published numbers (the project's reference to reproduce), and it is the
-proper likelihood of the unit-covariance mixture: each valid step is one observation,
-so a fully observed 8 s future rightly carries more evidence than a 1 s stub, and the
-large summed errors make the mixture assignment nearly hard (winner takes the gradient),
-which is what keeps the K modes diverse. The normalised variant is offered for
-experiments (e.g. datasets with many partially valid futures).
-
-A sample with no valid step contributes 0 (and zero gradients, up to rounding) in both modes.
+Specification: docs/model.md, "The loss".
 """
 
 from __future__ import annotations

@@ -1,23 +1,13 @@
 """Waymo Open Motion Dataset motion-prediction metrics, in numpy, as the official op computes them.
 
-:func:`motion_metrics` takes the inputs of the TF op ``py_metrics_ops.motion_metrics``
-(``waymo_open_dataset/metrics/motion_metrics.cc``) and returns minADE, minFDE, miss rate,
-overlap rate, mAP and soft mAP per object type (vehicle, pedestrian, cyclist) and measurement
-step (3, 5, 8 s with the 2021/2022 challenge config, :class:`MetricsConfig`), plus
-leaderboard-style averages. :class:`MotionMetricsAccumulator` pools several batches as one op
-call over their concatenation would.
+:func:`motion_metrics` takes the inputs of the TF op ``py_metrics_ops.motion_metrics`` and
+returns the metrics per object type and measurement step, plus averages;
+:class:`MotionMetricsAccumulator` pools several batches as one op call over their
+concatenation would; :func:`format_table` prints them. This module is the public API (it
+re-exports the config and the enumerations). ``§N`` in this package cites section N of
+the specification, ``MM 41-51``-style references lines of the official C++ source.
 
-The definitions the code follows are in ``docs/metrics.md``; ``§N`` in this package cites its
-section N, and ``MM 41-51``-style references cite lines of the official C++ source (the
-abbreviations are listed there). Known approximation and divergences (``docs/metrics.md``
-§10): the overlap box of a predicted agent whose GT is invalid at a step uses ``abs()`` of the
-padded dimensions; rows with the same ``scenario_id`` (which the op silently merges) and
-duplicate object ids among a row's tracks raise :class:`ValueError`.
-
-Layout: this module is the public API (it re-exports the config and the enumerations);
-the per-batch statistics are in :mod:`motioncnn_model.metrics_stats`, the overlap geometry
-in :mod:`motioncnn_model.metrics_overlap` and the mAP buckets and AP in
-:mod:`motioncnn_model.metrics_average_precision`.
+Specification: docs/metrics.md (code layout: its opening; differences from the op: "§10").
 """
 
 from __future__ import annotations

@@ -1,20 +1,11 @@
 """Per-batch statistics of the WOMD motion metrics: what one op call accumulates.
 
-:func:`batch_stats` turns one batch of op inputs into :class:`PooledStats`: the sums and
-counts behind minADE, minFDE, miss rate and overlap rate, and the mAP samples, per reported
-(object type, measurement step). Merging the statistics of several batches equals one op call
-over their concatenation. The steps, in the order of ``docs/metrics.md``:
-
-1. check the inputs (§2) and that object ids are unique among a row's tracks;
-2. find the objects: prediction groups with a masked agent, their agents' tracks and their
-   object type (§2, §3);
-3. gather each object's GT at the prediction steps and its displacement errors (§4);
-4. per measurement step: minADE and minFDE (§4), the miss test and miss rate (§5), the overlap
-   rate (§6, :mod:`motioncnn_model.metrics_overlap`) and the mAP samples (§7,
-   :mod:`motioncnn_model.metrics_average_precision`).
-
-Part of :mod:`motioncnn_model.metrics`; use :class:`~motioncnn_model.metrics.
+:func:`batch_stats` turns one batch of op inputs into :class:`PooledStats`. Part of
+:mod:`motioncnn_model.metrics`; use :class:`~motioncnn_model.metrics.
 MotionMetricsAccumulator` or :func:`~motioncnn_model.metrics.motion_metrics`.
+
+Specification: docs/metrics.md, "§2. Inputs, tracks and objects" to "§7. mAP and soft mAP"
+(the steps of :func:`batch_stats`: its opening, below the code layout).
 """
 
 from __future__ import annotations

@@ -1,29 +1,11 @@
 """Inference: per-sample confidences and trajectories in the agent and world frames.
 
-:func:`predict` runs a model over stores or TFRecord shards (in sample order: store
-order, or for shards the order ``rasterkit convert`` would store them in) and returns
-numpy arrays, one row per sample:
+:func:`predict` runs a model over stores or TFRecord shards and returns numpy arrays, one
+row per sample (``motioncnn predict`` writes them with
+:func:`motioncnn_model.predictions.save_predictions`); :func:`check_inputs_match` refuses
+inputs the model was not trained on.
 
-==========================  =================  =========================================
-key                         shape, dtype       meaning
-==========================  =================  =========================================
-``confidences``             (N, K) float32     softmax of the confidence logits
-``trajectories``            (N, K, 80, 2) f32  agent frame, metres (as ``future_xy``)
-``trajectories_world``      (N, K, 80, 2) f32  world frame: ``R(yaw) local + c``
-``object_id``               (N,) int64         WOMD ``state/id`` of the agent
-``scenario_id``             (N,) str           WOMD scenario id
-``agent_type``              (N,) int8          1 vehicle, 2 pedestrian, 3 cyclist, ...
-``current_xy``, ``yaw``     (N, 2), (N,) f32   the frame ``c`` and heading used
-``index``                   (N,) int64         global sample index over the inputs
-==========================  =================  =========================================
-
-Modes keep the model's order (not sorted by confidence). The world transform is the
-inverse of the store's ``local = R(-yaw) (world - c)``, computed in float64, with each
-batch's own frame (``current_xy``, ``yaw``): the stored one, or the moved frame where
-``augment`` turns and shifts the frames (test-time augmentation of shard input), whose
-predictions are so mapped back to the world.
-``motioncnn predict`` writes these arrays to one ``.npz`` file
-(:func:`motioncnn_model.predictions.save_predictions`).
+Specification: docs/model.md, "Predict".
 """
 
 from __future__ import annotations

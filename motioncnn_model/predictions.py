@@ -1,19 +1,11 @@
 """Predictions as files: the per-sample arrays any model's predictions are, read,
 checked and written.
 
-A predictions file is one ``.npz`` of per-sample arrays (what ``motioncnn predict``
-writes: :data:`PREDICTION_KEYS`, see :mod:`motioncnn_model.predict`); evaluation,
-submission and pictures read any model's with :meth:`Predictions.load`, which needs:
+:class:`Predictions` (:meth:`Predictions.load`) reads and checks a predictions file,
+:func:`save_predictions` writes one (:data:`PREDICTION_KEYS`); :func:`duplicate_pairs`
+and :func:`refuse_duplicate_samples` guard the ``(scenario_id, object_id)`` matching.
 
-* ``confidences`` (N, K): mode scores (raw: they rank mAP samples across the dataset),
-* ``trajectories_world`` (N, K, 80, 2): the 80 future positions (10 Hz, t = 0.1 .. 8.0 s)
-  of each mode in world coordinates (the frame of the store's ``gt_trajectory``),
-* ``object_id`` (N,) and ``scenario_id`` (N,): which agent each row predicts,
-* optionally ``trajectories`` (N, K, 80, 2) in the agent frame and ``agent_type`` (N,);
-  other keys are kept but not used.
-
-Rows are matched to samples by ``(scenario_id, object_id)``, never by position, so a
-pair may appear only once.
+Specification: docs/model.md, "The predictions file" (the keys written: "Predict").
 """
 
 from __future__ import annotations

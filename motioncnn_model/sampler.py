@@ -1,25 +1,11 @@
 """Batches of dataset positions: deterministic, epoch-aware, split across ranks.
 
-:class:`EpochBatchSampler` draws a permutation seeded by ``(seed, epoch)``, splits it
-across ``world_size`` ranks and cuts it into batches. ``set_epoch(epoch, start=k)``
-resumes at batch ``k`` of an epoch, so training continues exactly where a checkpoint
-was. In every mode the ``world_size`` per-rank batches of a step together are exactly
-the single-process batch of ``batch_size x world_size`` samples, and nothing depends on
-the loader's worker count.
+:class:`EpochBatchSampler` draws a ``(seed, epoch)``-seeded order (random for stores,
+scene-grouped for shards), splits it across ranks and cuts it into batches; ``set_epoch``
+resumes at any batch and :meth:`EpochBatchSampler.windows` gives a loader worker's windows.
 
-Two orders:
-
-* **random** (stores, ``groups=None``): a uniform permutation of the samples; rank
-  ``r`` takes every ``world_size``-th of it, like ``DistributedSampler``.
-* **scene-grouped** (``groups``: the scene of each position, for samples rasterized in
-  the loader, where a scene is parsed and prepared once for all of its targets that are
-  drawn together): the scenes are permuted, their samples listed scene after scene, and
-  the samples shuffled within *windows* of ``window`` global batches
-  (``window x batch_size x world_size`` samples). Each global batch is then sorted by
-  scene and rank ``r`` takes its ``r``-th block of ``batch_size``. A window is what a
-  loader worker renders at once (:meth:`EpochBatchSampler.windows`): each scene of it is
-  parsed once, except a scene cut by a window boundary (twice). A batch holds samples of
-  about ``window x batch_size / (samples per scene)`` scenes instead of ``batch_size``.
+Specification: docs/model.md, "The loader" (its paragraph "The sampler") and "Order and
+shuffling".
 """
 
 from __future__ import annotations

@@ -1,19 +1,11 @@
 """Training data straight from TFRecord shards: samples rasterized inside the loader.
 
 :class:`ShardDataset` is the :class:`~motioncnn_model.dataset.SampleDataset` of WOMD
-tf.Example shards, the second way in beside converted stores: the shards are indexed
-once (:mod:`rasterkit.shard_index`: record offsets and every sample's small fields,
-cached in the user's cache directory) and the loader's workers rasterize each batch
-with the conversion's own code (:class:`rasterkit.shard_samples.ShardSamples`), so a
-sample's raster and fields are byte-identical to what ``rasterkit convert`` with the
-same spec and options stores.
+shards (indexed by :mod:`rasterkit.shard_index`, drawn by
+:class:`rasterkit.shard_samples.ShardSamples`); :class:`ShardRasters` is what travels to
+the loader's workers.
 
-:class:`ShardRasters` is what travels to the workers (the shards' index, no open files):
-it renders a work item's samples with each record parsed once, optionally from agent
-frames moved by a :class:`~motioncnn_model.augment.FrameAugment`, and then returns the
-targets seen from the moved frames. :meth:`ShardDataset.sample_groups` gives the sampler
-each sample's scene, so that a scene's targets are drawn together
-(:class:`~motioncnn_model.sampler.EpochBatchSampler`'s scene-grouped order).
+Specification: docs/model.md, "Training from TFRecord shards".
 """
 
 from __future__ import annotations

@@ -1,39 +1,11 @@
 """Waymo motion-prediction challenge submissions, without protoc and without waymo_open_dataset.
 
-The ``MotionChallengeSubmission`` message of ``waymo_open_dataset/protos/motion_submission.proto``
-(proto2, package ``waymo.open_dataset``) is rebuilt here as a ``FileDescriptorProto`` in code,
-with the proto's field names, numbers, types and labels, and its message classes are made by
-``message_factory`` from a private descriptor pool (so this module can live beside an installed
-``waymo_open_dataset`` without a pool conflict). The binary is the same as the official
-classes write.
+:func:`build_submission` makes the ``MotionChallengeSubmission`` message (its proto rebuilt
+in code: :func:`file_descriptor_proto`) from predictions, :func:`write_submission` writes
+the ``.binproto`` shards and the ``.tar.gz``; :func:`read_submission` and
+:func:`submission_arrays` read one back.
 
-Field numbers, checked against the descriptor serialized in ``motion_submission_pb2.py`` of the
-``waymo-open-dataset-tf-2-12-0`` 1.6.7 wheel and against the proto source in the
-waymo-research/waymo-open-dataset repository::
-
-    Trajectory               center_x = 2 (repeated float, packed), center_y = 3 (same)
-    ScoredTrajectory         trajectory = 1, confidence = 2 (float)
-    SingleObjectPrediction   object_id = 1 (int32), trajectories = 2 (repeated)
-    PredictionSet            predictions = 1 (repeated)
-    ObjectTrajectory         object_id = 1 (int32), trajectory = 2
-    ScoredJointTrajectory    trajectories = 2 (repeated), confidence = 3 (float)
-    JointPrediction          joint_trajectories = 1 (repeated)
-    ChallengeScenarioPredictions
-                             scenario_id = 1, oneof prediction_set {
-                             single_predictions = 2, joint_prediction = 3 }
-    MotionChallengeSubmission
-                             scenario_predictions = 1 (repeated), submission_type = 2
-                             (enum UNKNOWN 0, MOTION_PREDICTION 1, INTERACTION_PREDICTION 2),
-                             account_name = 3, unique_method_name = 4, authors = 5
-                             (repeated), affiliation = 6, description = 7, method_link = 8,
-                             uses_lidar_data = 9, uses_camera_data = 10,
-                             uses_public_model_pretraining = 11, num_model_parameters = 12
-                             (string, e.g. "20M"), public_model_names = 13 (repeated string)
-
-A submission holds, per scenario and per predicted object, up to 6 scored trajectories of 16
-points: the world-frame positions at track steps 15, 20, ..., 90 (future indices 4, 9, ...,
-79 of the 80-step prediction). The challenge takes serialized ``MotionChallengeSubmission``
-files (possibly sharded, each with the metadata) packed in one ``.tar.gz``.
+Specification: docs/model.md, "The submission format" (and "Submit").
 """
 
 from __future__ import annotations

@@ -1,18 +1,11 @@
 """How rasters travel from the loader's workers to the main process.
 
-A :class:`~motioncnn_model.loader.BatchLoader`'s DataLoader runs a :class:`WorkerSource`:
-one work item (a window of the sampler's batches, :class:`WorkItems`) in, one payload per
-batch out, in one of three transports (the loader's module doc says which is used when):
+A :class:`~motioncnn_model.loader.BatchLoader`'s DataLoader runs a :class:`WorkerSource`
+over :class:`WorkItems`, in one of three transports: ``compressed``, ``packed``
+(:func:`pack_masks`, :func:`unpack_masks`, :func:`unpack_masks_torch`) or ``raw``
+(shared memory, :class:`SharedRing`).
 
-* ``compressed``: the stores' compressed chunks (decoded in the main process);
-* ``packed``: :func:`pack_masks` of the decoded rasters (0/255 channels as bits, the rest
-  dense), which :func:`unpack_masks` inverts on the device;
-* ``raw``: the uint8 rasters themselves, in shared memory. A worker draws a window into
-  one of a few reused shared buffers (:class:`SharedRing`) and sends a handle; the main
-  process copies each batch into its own host buffer and marks the buffer free. Fresh
-  shared memory costs a page fault every 4 KB, which measured more than the drawing
-  itself (docs/performance.md), and a buffer the main process has kept mapped is not
-  mapped again.
+Specification: docs/model.md, "The loader".
 """
 
 from __future__ import annotations

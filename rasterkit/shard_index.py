@@ -1,29 +1,11 @@
 """The index of a TFRecord shard for random access: its record offsets and its samples.
 
-Reading the samples of a shard in any order (:mod:`rasterkit.shard_samples`, the
-training loader) needs two things the shard does not say:
+:func:`index_shards` (one shard: :func:`index_shard`) builds each shard's
+:class:`ShardIndex`: the record offsets (one pass over the framing) and every sample's
+small fields (one parsing pass with the conversion's code, no rasterizing), cached under
+:func:`cache_root`, keyed by the shard's path, size and modification time.
 
-* **where each record starts**: one cheap pass over the TFRecord framing
-  (:func:`~rasterkit.womd.tfrecord.record_offsets`: each 12-byte header is read and the
-  payload skipped with a seek; nothing is parsed);
-* **which samples each record holds**: which agents are targets depends on the
-  selection and is only known once the record is parsed. One parsing pass per shard
-  and set of options runs exactly the conversion's code up to the rasters
-  (:func:`rasterkit.reading.read_scene`: the conversion's parsing and bad-record policy,
-  :func:`~rasterkit.samples.select_agents`, the rasterizer's agent frames and
-  :func:`~rasterkit.samples.sample_arrays`) and keeps every sample's small fields (its
-  record, agent slot, targets and metadata: what a store part holds besides the
-  rasters, about 1 KB a sample), the scene list and the skip counts. It never
-  rasterizes: about 2-3 ms a record (the parsing itself), see docs/model.md.
-
-Both are cached where a rerun finds them (:func:`cache_root`: ``$RASTERKIT_CACHE_DIR``,
-else the user's cache directory), one directory per shard keyed by its path, size and
-modification time (so a changed shard is indexed again), holding ``offsets.npy`` and
-one ``samples-KEY.npz`` per set of options (selection, record limit, WOMD version,
-input format, bad-record policy, geometry; the layers do not change which samples
-there are). Shards of either record format are read (each shard's format held from
-its first record, as the conversion does).
-Files are written atomically; an unwritable cache only costs the passes again.
+Specification: docs/model.md, "The index".
 """
 
 from __future__ import annotations

@@ -1,21 +1,12 @@
 """TFRecord shards read like a store: samples rasterized on demand, in any order.
 
-:func:`open_shards` indexes WOMD tf.Example shards (:mod:`rasterkit.shard_index`: record
-offsets and every sample's small fields, cached) and returns :class:`ShardSamples`, a
-random-access sequence of the samples ``rasterkit convert`` would write for the same
-inputs and options, in the same order (shard, record, agent slot). It answers what a
-:class:`~rasterkit.store.Store` answers: ``samples[i]``, :attr:`~ShardSamples.sample_fields`,
-:meth:`~ShardSamples.get_scene`, the spec and channels, so that training, prediction,
-evaluation and submission work on either; for the same inputs and options every field,
-raster and scene is byte-identical to the converted store's, because both are made by
-the same code (the conversion's record parsing, :class:`~rasterkit.rasterize.Rasterizer`,
-:func:`~rasterkit.samples.sample_arrays`, :func:`~rasterkit.samples.scene_arrays`).
+:func:`open_shards` indexes the shards (:mod:`rasterkit.shard_index`) and returns
+:class:`ShardSamples`, a :class:`~rasterkit.sample_index.SampleSource` of exactly the
+samples ``rasterkit convert`` would write for the same inputs and options, byte for byte
+and in the same order; :meth:`ShardSamples.render` is the loader's entry.
 
-:meth:`ShardSamples.render` is the loader's entry: the rasters of many samples at once,
-each record read (one seek) and parsed once and each scene prepared once for all of its
-requested targets; optionally with moved agent frames (augmentation), returning the
-targets seen from them. A :class:`ShardSamples` pickles without its open files and
-caches, so it can travel to loader worker processes.
+Specification: docs/model.md, "Training from TFRecord shards" ("Same samples as the
+store") and "The index".
 """
 
 from __future__ import annotations
