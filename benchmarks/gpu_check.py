@@ -282,9 +282,11 @@ def timed(fn: Callable[[], Any], mode: Mode, budget_s: float) -> tuple[float, in
 
 def trainer_for(run: Run, train: list[str], out: str, **options: Any) -> Any:
     """A :class:`~motioncnn_model.train.Trainer` on ``train`` with the check's device
-    (no validation, no TensorBoard, no progress bar; ``options`` on top)."""
+    (no validation, no TensorBoard, no progress bar; ``options``, by option name, on
+    top)."""
     from motioncnn_model.config import TrainConfig
     from motioncnn_model.train import Trainer
+    from rasterkit.options import from_values
 
     base: dict[str, Any] = {
         "train": train,
@@ -298,7 +300,7 @@ def trainer_for(run: Run, train: list[str], out: str, **options: Any) -> Any:
         "steps": 10**9,
     }
     base.update(options)
-    return Trainer(TrainConfig(**base))
+    return Trainer(from_values(TrainConfig, base))
 
 
 #: The trainer's batches, epoch after epoch (its loader, its sampler).
@@ -600,7 +602,7 @@ def section_overfit(run: Run) -> None:
         it = batches(trainer)
         for _ in range(steps):
             losses.append(float(trainer.train_step(next(it))))
-            trainer.step += 1
+            trainer.position.step += 1
             if run.section_left() < 3:
                 break
         it.close()

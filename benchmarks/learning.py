@@ -183,23 +183,30 @@ def build_data(root: Path, setup: LearningSetup, log: Log) -> dict[str, Any]:
 def make_trainer(setup: LearningSetup, train_store: str, out: Path) -> Any:
     """A :class:`~motioncnn_model.train.Trainer` of ``setup`` on ``train_store`` (no
     validation, no checkpoints: the loop here drives its loader and step)."""
-    from motioncnn_model.config import TrainConfig
+    from motioncnn_model.config import (
+        DataConfig,
+        LoopConfig,
+        ModelConfig,
+        OptimConfig,
+        RuntimeConfig,
+        ScheduleConfig,
+        TrainConfig,
+    )
     from motioncnn_model.train import Trainer
 
     config = TrainConfig(
-        train=[train_store],
-        out=str(out),
-        backbone=setup.backbone,
-        batch_size=setup.batch_size,
-        lr=setup.lr,
-        steps=setup.steps or 10**9,
-        val_every=0,
-        checkpoint_every=0,
-        workers=setup.workers,
-        device=setup.device,
-        tensorboard=False,
-        progress=False,
-        seed=setup.seed,
+        data=DataConfig(train=[train_store]),
+        model=ModelConfig(backbone=setup.backbone),
+        optim=OptimConfig(batch_size=setup.batch_size, lr=setup.lr),
+        schedule=ScheduleConfig(steps=setup.steps or 10**9),
+        loop=LoopConfig(val_every=0, checkpoint_every=0, seed=setup.seed),
+        runtime=RuntimeConfig(
+            out=str(out),
+            workers=setup.workers,
+            device=setup.device,
+            tensorboard=False,
+            progress=False,
+        ),
     )
     return Trainer(config)
 
@@ -207,9 +214,9 @@ def make_trainer(setup: LearningSetup, train_store: str, out: Path) -> Any:
 def batches(trainer: Any) -> Iterator[dict[str, Any]]:
     """The trainer's batches, epoch after epoch (its loader, its sampler)."""
     while True:
-        trainer.sampler.set_epoch(trainer.epoch, 0)
+        trainer.sampler.set_epoch(trainer.position.epoch, 0)
         yield from trainer.loader
-        trainer.epoch += 1
+        trainer.position.epoch += 1
 
 
 def _sync(device: Any) -> None:
@@ -266,8 +273,8 @@ def train_for(trainer: Any, deadline: float, steps: int | None, log: Log) -> dic
     return {
         "steps": step,
         "seconds": seconds,
-        "samples_per_s": step * trainer.config.batch_size / max(seconds, 1e-9),
-        "epochs": step * trainer.config.batch_size / len(trainer.train_set),
+        "samples_per_s": step * trainer.config.optim.batch_size / max(seconds, 1e-9),
+        "epochs": step * trainer.config.optim.batch_size / len(trainer.train_set),
         "loss_first": float(curve[0]),
         "loss_last": float(curve[-max(1, len(curve) // 10) :].mean()),
         "loss_tenths": tenths,

@@ -21,6 +21,7 @@ the device. Each row runs ``--warmup`` steps, then steps for ``--seconds`` (at l
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import shutil
 import sys
@@ -33,7 +34,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from motioncnn_model.config import TrainConfig
+from motioncnn_model.config import PAPER_RECIPE, ModelConfig
 from motioncnn_model.dataset import MotionDataset
 from motioncnn_model.loader import BatchLoader
 from motioncnn_model.loss import mixture_nll
@@ -60,7 +61,7 @@ class Step:
         if cuda:
             self.model.to(memory_format=torch.channels_last)
         self.call = torch.compile(self.model) if compile_ else self.model
-        recipe = TrainConfig(train=[], out="", backbone=backbone)
+        recipe = dataclasses.replace(PAPER_RECIPE, model=ModelConfig(backbone=backbone))
         self.opt = build_optimizer(self.model, recipe)
         self.sched = build_scheduler(self.opt, recipe)
         self.device = device

@@ -4,10 +4,11 @@ rasterized in the loader) and predict with it.
 The group :func:`main` holds ``train`` and ``predict`` (here) and ``evaluate``,
 ``submit`` and ``visualize`` (one module each: ``motioncnn_evaluate``,
 ``motioncnn_submit``, ``motioncnn_visualize``). The options of ``train`` are generated
-from :class:`motioncnn_model.config.TrainConfig` (see :mod:`rasterkit_cli.options`), so
-a new training option is one field there. torch and timm are imported inside the
-commands, so ``motioncnn --help`` stays fast. ``python -m rasterkit_cli.motioncnn`` runs
-the group (also under torchrun: ``torchrun ... -m rasterkit_cli.motioncnn train --ddp``).
+from :class:`motioncnn_model.config.TrainConfig`, its groups flattened into one flag per
+option (see :mod:`rasterkit_cli.options`), so a new training option is one field there.
+torch and timm are imported inside the commands, so ``motioncnn --help`` stays fast.
+``python -m rasterkit_cli.motioncnn`` runs the group (also under torchrun:
+``torchrun ... -m rasterkit_cli.motioncnn train --ddp``).
 """
 
 from __future__ import annotations
@@ -22,7 +23,8 @@ from typing import Any
 
 import click
 
-from motioncnn_model.config import TrainConfig, merge_resume_options
+from motioncnn_model.config import TrainConfig
+from rasterkit.options import from_values
 from rasterkit_cli.common import CONTEXT, one_line_warnings
 from rasterkit_cli.motioncnn_evaluate import evaluate_command
 from rasterkit_cli.motioncnn_inputs import (
@@ -90,13 +92,16 @@ def _check_launch(ddp: bool) -> None:
 def _train_config(
     ctx: click.Context, values: dict[str, Any], resume: bool, asked_to_resume: bool
 ) -> TrainConfig:
-    """The run's options: for a resumed run the saved ones with those given on the
-    command line on top, else the command's values (defaults included).
-    ``asked_to_resume``: --resume was given (and --out holds no run when not ``resume``)."""
+    """The run's options from the command's flat ``values`` (one per option): for a
+    resumed run the saved ones with those given on the command line on top, else the
+    command's values (defaults included). ``asked_to_resume``: --resume was given (and
+    --out holds no run when not ``resume``)."""
     if resume:
         saved = json.loads((Path(values["out"]) / "config.json").read_text())["options"]
         explicit = given_on_command_line(ctx, values)
-        return merge_resume_options(saved, {k: values[k] for k in explicit})
+        return from_values(
+            TrainConfig, {k: values[k] for k in explicit}, base=TrainConfig.from_dict(saved)
+        )
     missing = missing_required(TrainConfig, values)
     if missing and asked_to_resume:
         raise click.UsageError(
@@ -105,7 +110,7 @@ def _train_config(
         )
     if missing:
         raise click.UsageError(f"{', '.join(missing)} is required (unless resuming a run)")
-    return TrainConfig(**values)
+    return from_values(TrainConfig, values)
 
 
 @main.command(context_settings=CONTEXT)
@@ -144,7 +149,7 @@ def train(ctx: click.Context, resume: bool, ddp: bool, **options: Any) -> None:
     trainer = None
     try:
         config = _train_config(ctx, values, resume, asked_to_resume)
-        session = distributed(config.device) if ddp else contextlib.nullcontext()
+        session = distributed(config.runtime.device) if ddp else contextlib.nullcontext()
         with session:
             trainer = Trainer(config, resume=resume)
             summary = trainer.fit()
@@ -153,8 +158,8 @@ def train(ctx: click.Context, resume: bool, ddp: bool, **options: Any) -> None:
             click.echo("interrupted before training started", err=True)
         elif trainer.is_main:
             click.echo(
-                f"interrupted at step {trainer.step}; checkpoint of step "
-                f"{trainer.saved_step} saved, resume with --resume",
+                f"interrupted at step {trainer.position.step}; checkpoint of step "
+                f"{trainer.position.saved_step} saved, resume with --resume",
                 err=True,
             )
         raise click.exceptions.Exit(128 + signal.SIGINT) from None
@@ -217,7 +222,7 @@ def predict(
             dev,
             num_workers=workers,
             amp=amp,
-            transpose_hw=bool(config.get("transpose_hw", False)),
+            transpose_hw=config.model.transpose_hw,
             shard_options=convert_options(ctx, read_options, stores, config),
         )
         save_predictions(preds, out)

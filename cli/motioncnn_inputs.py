@@ -92,7 +92,7 @@ def convert_options(
     ctx: click.Context,
     values: Mapping[str, Any],
     paths: Sequence[str],
-    trained: Mapping[str, Any] | None = None,
+    trained: TrainConfig | None = None,
 ) -> ConvertOptions | None:
     """The conversion options of :func:`shard_options`' values for reading ``paths``;
     None where they are stores (which carry their own spec: giving these options then
@@ -115,8 +115,8 @@ def convert_options(
         return None
     spec = {k: values[k] for k in SPEC_FIELDS}
     for k in SPEC_FIELDS:
-        if trained is not None and k not in given and trained.get(k) is not None:
-            spec[k] = trained[k]
+        if trained is not None and k not in given and getattr(trained.data, k) is not None:
+            spec[k] = getattr(trained.data, k)
     try:
         raster_spec = SpecOptions(spec["preset"], spec["layers"], list(spec["params"])).spec()
     except ParamSyntaxError as exc:
@@ -180,7 +180,7 @@ def load_predictions(store: Any, predictions_path: Path | None, loaded: Any = No
         from motioncnn_model.predict import predict
 
         model, config, dev = loaded
-        raw = predict(model, store, device=dev, transpose_hw=bool(config.get("transpose_hw")))
+        raw = predict(model, store, device=dev, transpose_hw=config.model.transpose_hw)
         return Predictions.load(raw)
     try:
         return Predictions.load(predictions_path)

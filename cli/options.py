@@ -7,8 +7,11 @@ from an option dataclass.
 name with ``-`` for ``_`` (or the declared ``flag``), the type, default and bounds come
 from the field, the help from its declaration. A ``bool`` defaulting to ``False`` is a
 plain flag; one defaulting to ``True`` or ``None`` is a ``--x/--no-x`` pair; a list is
-a repeatable option. The click parameter names are the field names, so
-:func:`config_values` maps the command's arguments back to field values.
+a repeatable option. A grouped option class (``TrainConfig.optim``, ...) is flattened
+here, and only here: one option per field of every group, named by the field. The
+click parameter names are the field names, so :func:`config_values` maps the command's
+arguments back to field values, from which
+:func:`rasterkit.options.from_values` builds the (grouped) options object.
 
 The other decorators are the options several commands share: ``-o/--out`` (every
 command that writes a file or directory), ``--device``, ``--workers``, ``--batch-size``.

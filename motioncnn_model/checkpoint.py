@@ -1,18 +1,12 @@
-"""Checkpoints that survive a kill at any moment, RNG state capture, and model loading.
+"""Checkpoints that survive a kill at any moment, RNG state capture, and every way
+weights get into a model: a training checkpoint (:func:`load_model`), a weights file or
+timm's ImageNet weights at the start of a run (:func:`load_weights`).
 
 :func:`atomic_save` writes to a temporary file in the destination's directory, flushes
 and fsyncs it, then ``os.replace``-s it over the destination and fsyncs the directory:
 at every instant the destination is either the complete old file or the complete new
-one (:func:`motioncnn_model.files.atomic_write`). :func:`~motioncnn_model.files.atomic_link`
-makes ``best.pt`` share ``last.pt``'s file (a hard link, falling back to a copy), so
-keeping the best checkpoint costs no second write.
-
-A training checkpoint (see :mod:`motioncnn_model.train`) is a dict with ``model``
-(state dict of the unwrapped model), ``model_config`` (:attr:`MotionCNN.config`),
-``optimizer``, ``scheduler``, ``sampler`` (epoch and start batch), ``step``,
-``rng`` (:func:`rng_state`; ``rng_ranks``: every DDP rank's), ``world_size``,
-``config`` (the run's options, :meth:`~motioncnn_model.config.TrainConfig.to_dict`),
-``best`` and ``format``. Everything in it loads with ``torch.load(weights_only=True)``.
+one (:func:`motioncnn_model.files.atomic_write`). The checkpoint's contents are
+specified in docs/model.md ("Checkpoints").
 """
 
 from __future__ import annotations
@@ -26,8 +20,9 @@ from typing import Any
 import numpy as np
 import torch
 
+from motioncnn_model.config import TrainConfig
 from motioncnn_model.files import atomic_link, atomic_write, atomic_write_bytes, file_kind
-from motioncnn_model.model import MotionCNN
+from motioncnn_model.model import MotionCNN, create_backbone
 
 __all__ = [
     "CHECKPOINT_FORMAT",
@@ -36,6 +31,8 @@ __all__ = [
     "atomic_write_bytes",  # likewise
     "load_checkpoint",
     "load_model",
+    "load_state_file",
+    "load_weights",
     "rng_state",
     "set_rng_state",
 ]
@@ -119,14 +116,72 @@ def _not_a_checkpoint(path: str | os.PathLike[str], kind: str) -> str:
 
 def load_model(
     path: str | os.PathLike[str], device: str | torch.device = "cpu"
-) -> tuple[MotionCNN, dict[str, Any]]:
+) -> tuple[MotionCNN, TrainConfig]:
     """The model of a checkpoint (``last.pt``/``best.pt``), in eval mode on ``device``
     (its ``channel_names`` those it was trained on, where the checkpoint records them),
-    and the checkpoint's run config (e.g. ``transpose_hw``, the input convention)."""
+    and the options of the run that wrote it (e.g. ``model.transpose_hw``, the input
+    convention; checkpoints of runs before the options were grouped load too)."""
     ckpt = load_checkpoint(path)
-    model = MotionCNN(**ckpt["model_config"], pretrained=False)
+    model = MotionCNN(**ckpt["model_config"])
     model.load_state_dict(ckpt["model"])
     names = ckpt.get("channel_names")  # absent in checkpoints before it was recorded
     model.channel_names = [str(c) for c in names] if names is not None else None
     model.to(device).eval()
-    return model, dict(ckpt.get("config") or {})
+    return model, TrainConfig.from_dict(ckpt["config"])
+
+
+def load_state_file(path: str | os.PathLike[str]) -> dict[str, torch.Tensor]:
+    """Tensors of a weights file: a state dict saved by :func:`torch.save` (plain, or
+    a training checkpoint with a ``model`` entry) or a ``.safetensors`` file."""
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"weights file not found: {path}")
+    if path.endswith(".safetensors"):
+        from safetensors.torch import load_file
+
+        return dict(load_file(path))
+    obj = torch.load(path, map_location="cpu", weights_only=True)
+    if isinstance(obj, Mapping):
+        for key in ("model", "state_dict", "model_state_dict"):
+            inner = obj.get(key)
+            if isinstance(inner, Mapping):
+                obj = inner
+                break
+    if not isinstance(obj, Mapping) or not all(isinstance(v, torch.Tensor) for v in obj.values()):
+        raise ValueError(f"{path}: not a state dict of tensors")
+    return {str(k): v for k, v in obj.items()}
+
+
+def load_weights(
+    model: MotionCNN,
+    weights: str | os.PathLike[str] | None = None,
+    *,
+    pretrained: bool = False,
+) -> MotionCNN:
+    """Give a freshly built ``model`` its initial weights, and return it: those of the
+    local file ``weights`` (see :func:`load_state_file`), else with ``pretrained`` timm's
+    ImageNet weights (a download), else none (it keeps its random initialisation).
+
+    A file of a full MotionCNN state dict (keys ``backbone.*`` and ``head.*``, e.g. a
+    ``last.pt``) is loaded as is; any other is a timm backbone state dict, which timm
+    adapts as it does its own pretrained weights: the stem to ``model.in_channels``
+    input channels, the classifier dropped. The global RNG is left as it was, so a run
+    draws the same random numbers with or without initial weights.
+    """
+    if weights is None and not pretrained:
+        return model
+    state = load_state_file(weights) if weights is not None else None
+    if state is not None and any(k.startswith("backbone.") for k in state):
+        model.load_state_dict(state, strict=True)
+        return model
+    overlay = {"pretrained_cfg_overlay": {"state_dict": state}} if state is not None else {}
+    with torch.random.fork_rng(devices=[]):  # timm initialises before it loads
+        loaded = create_backbone(
+            model.backbone_name,
+            model.in_channels,
+            pretrained=True,
+            **overlay,
+            **model.backbone_kwargs,
+        )
+    model.backbone.load_state_dict(loaded.state_dict())
+    return model

@@ -1,23 +1,9 @@
 """The MotionCNN network: a timm backbone and one linear layer (Konev et al. 2021).
 
-``MotionCNN(backbone, in_channels)`` creates the timm model ``backbone`` with
-``in_chans=in_channels`` and ``num_classes=0`` (so it returns the globally pooled
-features), then one :class:`torch.nn.Linear` maps them to ``n_modes`` confidence
-logits followed by ``n_modes * n_steps * 2`` coordinates, as in the paper.
-:meth:`MotionCNN.forward` returns ``(logits (B, K), trajectories (B, K, T, 2))``; the
-trajectories are in the agent frame, in metres, like the store's ``future_xy``.
-
-Backbones: any timm name (``timm.list_models()``), with or without a pretrained tag;
-``xception71`` (timm's ``xception71``, pretrained tag ``xception71.tf_in1k``, the
-paper's best) and ``resnet18`` are tested.
-
-Pretrained weights: ``pretrained=True`` lets timm download ImageNet weights (needs
-network access; the first convolution is adapted to ``in_channels`` by timm). Without
-network access, download the file elsewhere and pass ``weights=PATH`` (``.pth``,
-``.pt``, ``.bin`` or ``.safetensors``): either a timm backbone state dict (3 input
-channels are adapted to ``in_channels`` the same way, the classifier is dropped), or a
-full MotionCNN state dict / training checkpoint (``last.pt``, ``best.pt``). The tests
-use ``pretrained=False``: the machines they run on cannot download weights.
+``MotionCNN(backbone, in_channels)`` is the architecture only, randomly initialised (it
+reads no file and downloads nothing); weights are loaded by
+:mod:`motioncnn_model.checkpoint`. The network, its backbones and its weights are
+specified in docs/model.md ("The network", "Backbones and pretrained weights").
 """
 
 from __future__ import annotations
@@ -25,15 +11,13 @@ from __future__ import annotations
 import contextlib
 import difflib
 import logging
-import os
 import sys
-from collections.abc import Mapping
 from typing import Any
 
 import torch
 from torch import nn
 
-__all__ = ["MotionCNN", "import_timm", "load_state_file", "resolve_backbone"]
+__all__ = ["MotionCNN", "create_backbone", "import_timm", "resolve_backbone"]
 
 log = logging.getLogger("motioncnn_model.model")
 
@@ -97,26 +81,12 @@ def resolve_backbone(name: str) -> str:
     return name
 
 
-def load_state_file(path: str | os.PathLike[str]) -> dict[str, torch.Tensor]:
-    """Tensors of a weights file: a state dict saved by :func:`torch.save` (plain, or
-    a training checkpoint with a ``model`` entry) or a ``.safetensors`` file."""
-    path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"weights file not found: {path}")
-    if path.endswith(".safetensors"):
-        from safetensors.torch import load_file
-
-        return dict(load_file(path))
-    obj = torch.load(path, map_location="cpu", weights_only=True)
-    if isinstance(obj, Mapping):
-        for key in ("model", "state_dict", "model_state_dict"):
-            inner = obj.get(key)
-            if isinstance(inner, Mapping):
-                obj = inner
-                break
-    if not isinstance(obj, Mapping) or not all(isinstance(v, torch.Tensor) for v in obj.values()):
-        raise ValueError(f"{path}: not a state dict of tensors")
-    return {str(k): v for k, v in obj.items()}
+def create_backbone(name: str, in_channels: int, **kwargs: Any) -> nn.Module:
+    """The timm model ``name`` for ``in_channels`` input channels, without its classifier
+    (``num_classes=0``: it returns the globally pooled features); ``kwargs`` go to
+    ``timm.create_model`` (``pretrained=True`` and a ``pretrained_cfg_overlay`` there
+    load weights, which :mod:`motioncnn_model.checkpoint` does)."""
+    return import_timm().create_model(name, in_chans=in_channels, num_classes=0, **kwargs)
 
 
 class MotionCNN(nn.Module):
@@ -127,8 +97,6 @@ class MotionCNN(nn.Module):
         in_channels: raster channels (25 for the MotionCNN rasters).
         n_modes: K, the number of predicted trajectories.
         n_steps: T, future steps per trajectory (80 = 8 s at 10 Hz).
-        pretrained: let timm download ImageNet weights (needs network access).
-        weights: a local weights file (see the module doc); overrides ``pretrained``.
         **backbone_kwargs: passed on to ``timm.create_model`` (e.g. ``drop_rate``).
 
     The forward pass takes float rasters (B, C, H, W) and returns ``(logits, traj)``:
@@ -142,37 +110,22 @@ class MotionCNN(nn.Module):
         in_channels: int,
         n_modes: int = 6,
         n_steps: int = 80,
-        pretrained: bool = False,
-        weights: str | os.PathLike[str] | None = None,
         **backbone_kwargs: Any,
     ) -> None:
         super().__init__()
         if in_channels < 1 or n_modes < 1 or n_steps < 1:
             raise ValueError("in_channels, n_modes and n_steps must be positive")
-        timm = import_timm()
         name = resolve_backbone(backbone)
-        state = load_state_file(weights) if weights is not None else None
-        full = state is not None and any(k.startswith("backbone.") for k in state)
-        kwargs: dict[str, Any] = dict(backbone_kwargs)
-        if state is not None and not full:
-            # A backbone state dict: timm adapts the stem to in_chans, drops the classifier.
-            kwargs["pretrained_cfg_overlay"] = {"state_dict": state}
-        self.backbone = timm.create_model(
-            name,
-            pretrained=bool(pretrained or (state is not None and not full)),
-            in_chans=in_channels,
-            num_classes=0,
-            **kwargs,
-        )
+        self.backbone = create_backbone(name, in_channels, **backbone_kwargs)
         self.backbone_name = name
+        #: The extra ``timm.create_model`` arguments of the backbone.
+        self.backbone_kwargs = dict(backbone_kwargs)
         self.in_channels = int(in_channels)
         self.n_modes = int(n_modes)
         self.n_steps = int(n_steps)
         #: The input channels it was trained on (set from a checkpoint; None if unknown).
         self.channel_names: list[str] | None = None
         self.head = nn.Linear(self.backbone.num_features, n_modes + n_modes * n_steps * 2)
-        if full and state is not None:
-            self.load_state_dict(state, strict=True)
 
     @property
     def config(self) -> dict[str, Any]:

@@ -1,61 +1,9 @@
 """Training MotionCNN: the paper's recipe, resumable to the bit, ready for DDP.
 
-Defaults (the paper / the authors' code): backbone ``xception71``, batch 48, AdamW with
-lr 1e-3 and weight decay 1e-2, ``CosineAnnealingWarmRestarts(T_0=11350, T_mult=1,
-eta_min=1e-5)`` stepped every iteration, 340,500 iterations (their 60 "epochs" of 1/8
-of the training set), the loss of :func:`motioncnn_model.loss.mixture_nll` with the
-authors' unnormalised sum. On CUDA: bf16 autocast and channels-last (both on by
-default there), optional ``torch.compile``; on a CPU everything runs in float32. The
-options are :class:`~motioncnn_model.config.TrainConfig` (declared once in
-:mod:`motioncnn_model.config`, with the rules for resuming).
-
-A run directory holds::
-
-    config.json     every option, the resolved values (steps, device, ...), versions,
-                    and the provenance (root attributes) of every store used
-    metrics.jsonl   one JSON object per line: {"kind": "train", "step", "loss", "lr",
-                    "samples_per_s", ...} every ``log_every`` steps, {"kind": "val",
-                    "step", "loss", "min_ade", "min_fde", "n"} at each validation
-    last.pt         the latest checkpoint (see motioncnn_model.checkpoint)
-    best.pt         the checkpoint with the lowest validation loss so far
-    tb/             TensorBoard events, if tensorboard is installed
-
-(written through :mod:`motioncnn_model.run_log`; the validation pass is
-:mod:`motioncnn_model.validation`). Checkpoints are written atomically (a kill at any
-moment leaves the previous one intact), every ``checkpoint_every`` steps, after each
-validation, at the end, and on SIGTERM or Ctrl-C. ``resume=True`` restores model,
-optimizer, scheduler, the sampler's epoch and batch, and the torch/numpy/python RNG
-states: N steps in one go and N/2 + N/2 with a restart in between give the same
-weights. Metrics lines logged after the checkpoint by a killed run are dropped on
-resume.
-
-DDP (``torchrun --nproc_per_node N -m rasterkit_cli.motioncnn train --ddp ...`` or
-``torchrun --nproc_per_node N --no-python motioncnn train --ddp ...``):
-:func:`~motioncnn_model.distributed.distributed` initialises the default process group
-from torchrun's environment and destroys it on exit and on errors; a :class:`Trainer`
-created inside it trains a :class:`~torch.nn.parallel.DistributedDataParallel` model
-(its collectives are those of :class:`~motioncnn_model.distributed.RankGroup`):
-
-* ``batch_size`` is **per rank** (the torch convention): the global batch is
-  ``batch_size x world_size``. Every rank reads the stores itself; the sampler gives
-  rank ``r`` every ``world_size``-th sample of the epoch's permutation, so the global
-  batch ``k`` is exactly the single-process batch ``k`` of ``batch_size x world_size``
-  samples (and gradients are averaged, so the step is the same up to rounding).
-* Only rank 0 writes (config.json, metrics.jsonl, TensorBoard, checkpoints) and shows
-  progress. The logged training loss is the mean over all ranks.
-* Validation is split across ranks (every sample exactly once) with rank 0's buffers
-  (e.g. batch-norm statistics) broadcast first, and the sums are all-reduced: every rank
-  gets the metrics of the model that rank 0 saves.
-* Each rank draws from its own RNG streams (seeded by ``(seed, rank)`` after the model
-  is built). A checkpoint holds every rank's RNG state (``rng_ranks``, gathered to
-  rank 0; ``rng`` is rank 0's) and ``world_size``; on resume each rank restores its own,
-  and a checkpoint only resumes with the same world size. Checkpoint writes are
-  synchronised: the gather before, a barrier after.
-* SIGTERM (what torchrun forwards when it is stopped) and, under DDP, SIGINT request a
-  stop; the ranks agree on it after every step (a one-element all-reduce on a gloo
-  group), so they all stop, and save, at the same step. torchrun signals each rank's
-  whole process group, so the loaders' worker processes start sessions of their own
-  (they would die of the signal, and the rank with them, before the step ended).
+:class:`Trainer` is one run (its model, optimiser, loaders and position); its step loop
+is :class:`~motioncnn_model.train_loop.TrainingLoop`, its options a
+:class:`~motioncnn_model.config.TrainConfig`. The recipe, the run directory, resume and
+DDP are specified in docs/model.md ("Training", "Resume", "Training on several GPUs").
 """
 
 from __future__ import annotations
@@ -74,6 +22,7 @@ from motioncnn_model.checkpoint import (
     CHECKPOINT_FORMAT,
     atomic_save,
     load_checkpoint,
+    load_weights,
     rng_state,
     set_rng_state,
 )
@@ -87,7 +36,7 @@ from motioncnn_model.loss import mixture_nll
 from motioncnn_model.model import MotionCNN
 from motioncnn_model.run_log import versions, write_json
 from motioncnn_model.sampler import EpochBatchSampler
-from motioncnn_model.train_loop import TrainingLoop
+from motioncnn_model.train_loop import LoopPosition, TrainingLoop
 from motioncnn_model.validation import validation_metrics, validation_sums
 
 __all__ = [
@@ -106,49 +55,46 @@ N_FUTURE = 80
 # ------------------------------------------------------------------ the recipe's parts
 
 
-def build_model(config: TrainConfig, in_channels: int, *, fresh: bool = True) -> MotionCNN:
-    """The network of ``config`` for ``in_channels`` raster channels (on the CPU). Its
-    initial weights (``pretrained``, ``weights``) are loaded only for a ``fresh`` run; a
-    resumed one gets its weights from the checkpoint."""
-    return MotionCNN(
-        config.backbone,
-        in_channels,
-        n_modes=config.n_modes,
-        n_steps=N_FUTURE,
-        pretrained=config.pretrained and fresh,
-        weights=config.weights if fresh else None,
-    )
+def build_model(config: TrainConfig, in_channels: int) -> MotionCNN:
+    """The network of ``config`` for ``in_channels`` raster channels (on the CPU),
+    randomly initialised: a new run then loads its initial weights
+    (:func:`~motioncnn_model.checkpoint.load_weights`), a resumed one its checkpoint's."""
+    model = config.model
+    return MotionCNN(model.backbone, in_channels, n_modes=model.n_modes, n_steps=N_FUTURE)
 
 
 def build_optimizer(model: torch.nn.Module, config: TrainConfig) -> torch.optim.Optimizer:
-    """AdamW with ``config.lr`` and ``config.weight_decay`` (the paper's optimiser)."""
-    return torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    """AdamW with ``optim.lr`` and ``optim.weight_decay`` (the paper's optimiser)."""
+    optim = config.optim
+    return torch.optim.AdamW(model.parameters(), lr=optim.lr, weight_decay=optim.weight_decay)
 
 
 def build_scheduler(
     optimizer: torch.optim.Optimizer, config: TrainConfig
 ) -> torch.optim.lr_scheduler.CosineAnnealingWarmRestarts:
-    """Cosine annealing with warm restarts (``t0``, ``t_mult``, ``eta_min``), stepped
-    every iteration."""
+    """Cosine annealing with warm restarts (``schedule.t0``, ``t_mult``, ``eta_min``),
+    stepped every iteration."""
+    schedule = config.schedule
     return torch.optim.lr_scheduler.CosineAnnealingWarmRestarts(
-        optimizer, T_0=config.t0, T_mult=config.t_mult, eta_min=config.eta_min
+        optimizer, T_0=schedule.t0, T_mult=schedule.t_mult, eta_min=schedule.eta_min
     )
 
 
 def total_steps(config: TrainConfig, batches_per_epoch: int) -> int:
-    """The run's length in steps: ``steps``, else ``epochs`` of ``batches_per_epoch``,
-    else :data:`~motioncnn_model.config.DEFAULT_STEPS`."""
-    if config.steps is not None:
-        return int(config.steps)
-    if config.epochs is not None:
-        return math.ceil(config.epochs * batches_per_epoch)
+    """The run's length in steps: ``schedule.steps``, else ``schedule.epochs`` of
+    ``batches_per_epoch``, else :data:`~motioncnn_model.config.DEFAULT_STEPS`."""
+    schedule = config.schedule
+    if schedule.steps is not None:
+        return int(schedule.steps)
+    if schedule.epochs is not None:
+        return math.ceil(schedule.epochs * batches_per_epoch)
     return DEFAULT_STEPS
 
 
 def _open(config: TrainConfig, paths: list[str]) -> SampleDataset:
     """The dataset of ``paths``: stores, or TFRecord shards read with the run's shard
     options (refused with stores, which carry their own spec and selection)."""
-    ds = open_dataset(paths, config.convert_options(), workers=config.workers)
+    ds = open_dataset(paths, config.data.convert_options(), workers=config.runtime.workers)
     given = config.shard_options_given()
     if isinstance(ds, MotionDataset) and given:
         raise ValueError(
@@ -162,14 +108,15 @@ def _open(config: TrainConfig, paths: list[str]) -> SampleDataset:
 def _datasets(config: TrainConfig) -> tuple[SampleDataset, SampleDataset | None]:
     """The training set (``train_fraction`` of the stores or shards) and the validation
     set (``val_limit`` samples of its own; None without ``val`` inputs)."""
-    train_ds = _open(config, config.train)
-    if config.train_fraction is not None:
-        train_ds = train_ds.subsample(config.train_fraction, seed=config.seed)
-    if not config.val:
+    data, seed = config.data, config.loop.seed
+    train_ds = _open(config, data.train)
+    if data.train_fraction is not None:
+        train_ds = train_ds.subsample(data.train_fraction, seed=seed)
+    if not data.val:
         return train_ds, None
-    val_ds = _open(config, config.val)
-    if config.val_limit is not None and config.val_limit < len(val_ds):
-        val_ds = val_ds.subsample(n=config.val_limit, seed=config.seed)
+    val_ds = _open(config, data.val)
+    if data.val_limit is not None and data.val_limit < len(val_ds):
+        val_ds = val_ds.subsample(n=data.val_limit, seed=seed)
     if val_ds.raster_shape != train_ds.raster_shape:
         raise ValueError("validation and training rasters differ in shape")
     return train_ds, val_ds
@@ -215,8 +162,8 @@ class Trainer:
     process.
 
     Args:
-        config: the options (``batch_size`` is per rank).
-        resume: continue from ``config.out/last.pt`` (error if absent).
+        config: the options (``optim.batch_size`` is per rank).
+        resume: continue from ``runtime.out/last.pt`` (error if absent).
         rank, world_size: default from the process group, else the ``RANK``/
             ``WORLD_SIZE`` environment; more than one rank needs a process group.
     """
@@ -234,17 +181,18 @@ class Trainer:
         self.rank, self.world_size = self.ranks.rank, self.ranks.world_size
         self.is_main = self.ranks.is_main
         self.config = config
-        self.out = Path(config.out)
-        self.device = self.ranks.use_device(resolve_device(config.device))
+        runtime = config.runtime
+        self.out = Path(runtime.out)
+        self.device = self.ranks.use_device(resolve_device(runtime.device))
         cuda = self.device.type == "cuda"
         if cuda:
             torch.backends.cudnn.benchmark = True  # fixed input size
-        self.amp = cuda if config.amp is None else bool(config.amp)
-        self.channels_last = cuda if config.channels_last is None else bool(config.channels_last)
+        self.amp = cuda if runtime.amp is None else bool(runtime.amp)
+        self.channels_last = cuda if runtime.channels_last is None else bool(runtime.channels_last)
         config.check()
         ckpt = _open_run(self.out, config, resume)
 
-        _seed_everything(config.seed)
+        _seed_everything(config.loop.seed)
         # Rank 0 indexes TFRecord shards first (into the cache), the others then read
         # its index instead of parsing every shard again.
         if not self.is_main:
@@ -252,7 +200,9 @@ class Trainer:
         self.train_set, self.val_set = _datasets(config)
         if self.is_main:
             self.ranks.barrier()
-        model = build_model(config, self.train_set.raster_shape[0], fresh=ckpt is None)
+        model = build_model(config, self.train_set.raster_shape[0])
+        if ckpt is None:
+            load_weights(model, config.model.weights, pretrained=config.model.pretrained)
         model.to(self.device)
         if self.channels_last:
             model.to(memory_format=torch.channels_last)
@@ -260,7 +210,7 @@ class Trainer:
         if self.distributed:
             # Same initial weights on every rank (DDP broadcasts rank 0's anyway), then
             # independent RNG streams per rank (dropout and the like).
-            _seed_everything(_rank_seed(config.seed, self.rank))
+            _seed_everything(_rank_seed(config.loop.seed, self.rank))
             self.ranks.open_control_group()
         self.train_model = self.wrap_model(model)
         self.optimizer = build_optimizer(model, config)
@@ -268,62 +218,62 @@ class Trainer:
         self._build_loaders()
         self.total_steps = total_steps(config, self.batches_per_epoch)
 
-        self.step = 0
-        self.epoch = 0
-        self.batch_in_epoch = 0
-        self.best = math.inf
+        #: Where the run is (restored from the checkpoint when resumed).
+        self.position = LoopPosition()
         self.resumed_from: int | None = None
         if ckpt is not None:
             self._restore(ckpt)
-        self.saved_step = self.step  # the step of the last checkpoint written
 
     def _build_loaders(self) -> None:
         """The training sampler and loader, and the validation loader (if any)."""
         config = self.config
+        batch_size, seed = config.optim.batch_size, config.loop.seed
+        window = config.data.shuffle_window
         self.sampler = EpochBatchSampler(
             len(self.train_set),
-            config.batch_size,
+            batch_size,
             shuffle=True,
-            seed=config.seed,
+            seed=seed,
             drop_last=True,
             rank=self.rank,
             world_size=self.world_size,
             groups=self.train_set.sample_groups(),
-            window=config.shuffle_window,
+            window=window,
         )
         self.batches_per_epoch = self.sampler.batches_per_epoch()
         if self.batches_per_epoch < 1:
             raise ValueError(
                 f"{len(self.train_set)} training samples make no batch of "
-                f"{config.batch_size} per rank ({self.world_size} ranks)"
+                f"{batch_size} per rank ({self.world_size} ranks)"
             )
         loader_kw: dict[str, Any] = {
             "device": self.device,
-            "num_workers": config.workers,
-            "transport": config.transport,
-            "transpose_hw": config.transpose_hw,
+            "num_workers": config.runtime.workers,
+            "transport": config.runtime.transport,
+            "transpose_hw": config.model.transpose_hw,
             "channels_last": self.channels_last,
         }
+        augment = config.augment
         self.loader = BatchLoader(
             self.train_set,
             self.sampler,
-            mirror_p=config.mirror_p,
-            rotate_deg=config.aug_rotate,
-            shift_m=config.aug_shift,
-            seed=config.seed,
+            mirror_p=augment.mirror_p,
+            rotate_deg=augment.aug_rotate,
+            shift_m=augment.aug_shift,
+            seed=seed,
             **loader_kw,
         )
         self.val_loader: BatchLoader | None = None
         if self.val_set is not None:
             val_sampler = EpochBatchSampler(
                 len(self.val_set),
-                config.val_batch_size or config.batch_size,
+                config.loop.val_batch_size or batch_size,
                 shuffle=False,
                 drop_last=False,
                 rank=self.rank,
                 world_size=self.world_size,
                 groups=self.val_set.sample_groups(),
-                window=config.shuffle_window,
+                window=window,
             )
             self.val_loader = BatchLoader(self.val_set, val_sampler, **loader_kw)
 
@@ -336,7 +286,7 @@ class Trainer:
 
             ids = [self.device.index] if self.device.type == "cuda" else None
             wrapped = DistributedDataParallel(model, device_ids=ids)
-        if self.config.compile:
+        if self.config.runtime.compile:
             return torch.compile(wrapped)  # type: ignore[return-value]
         return wrapped
 
@@ -353,13 +303,7 @@ class Trainer:
             "model_config": self.model.config,
             "optimizer": self.optimizer.state_dict(),
             "scheduler": self.scheduler.state_dict(),
-            "sampler": {
-                "epoch": self.epoch,
-                "start": self.batch_in_epoch,
-                "seed": self.config.seed,
-            },
-            "step": self.step,
-            "best": self.best,
+            **self.position.checkpoint_entries(self.config.loop.seed),
             "rng": rngs[0],
             "rng_ranks": rngs,
             "world_size": self.world_size,
@@ -380,11 +324,8 @@ class Trainer:
         self.optimizer.load_state_dict(ckpt["optimizer"])
         self.scheduler.load_state_dict(ckpt["scheduler"])
         self.sampler.load_state_dict(ckpt["sampler"])
-        self.epoch = int(ckpt["sampler"]["epoch"])
-        self.batch_in_epoch = int(ckpt["sampler"]["start"])
-        self.step = int(ckpt["step"])
-        self.best = float(ckpt["best"])
-        self.resumed_from = self.step
+        self.position = LoopPosition.from_checkpoint(ckpt)
+        self.resumed_from = self.position.step
         states = ckpt.get("rng_ranks") or [ckpt["rng"]]
         set_rng_state(states[self.rank])
 
@@ -399,7 +340,7 @@ class Trainer:
                 atomic_link(last, self.out / "best.pt")
         del state
         self.ranks.barrier()
-        self.saved_step = self.step
+        self.position.saved_step = self.position.step
 
     # -- steps
 
@@ -413,12 +354,12 @@ class Trainer:
             traj.float(),
             batch["future_xy"],
             batch["future_valid"],
-            normalize=self.config.loss_normalize,  # type: ignore[arg-type]
+            normalize=self.config.optim.loss_normalize,  # type: ignore[arg-type]
         )
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        if self.config.grad_clip:
-            torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.config.grad_clip)
+        if self.config.optim.grad_clip:
+            torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.config.optim.grad_clip)
         self.optimizer.step()
         self.scheduler.step()
         return loss.detach()
@@ -429,7 +370,10 @@ class Trainer:
             return None
         self.ranks.broadcast_buffers(self.model)  # all ranks validate the saved model
         sums = validation_sums(
-            self.model, self.val_loader, amp=self.amp, loss_normalize=self.config.loss_normalize
+            self.model,
+            self.val_loader,
+            amp=self.amp,
+            loss_normalize=self.config.optim.loss_normalize,
         )
         return validation_metrics({k: self.ranks.all_reduce(v) for k, v in sums.items()})
 

@@ -7,6 +7,13 @@ metadata the rest. From that one declaration the command line makes its options
 (``rasterkit_cli.options.config_options``), the option objects are stored (a store's
 attributes, a run's ``config.json``), and a resume is checked (``resumable``). Adding
 an option is one new field.
+
+An option class may group its options: a field declared with :func:`group`, whose type
+is itself an option class (e.g. ``TrainConfig.optim``), contributes that class's
+options, each named by its own field name (names are unique across the groups) and
+reached along its :attr:`DeclaredOption.path`. :func:`from_values` builds a (grouped) instance from
+option values keyed by those names, which is how the command line's flat options
+become one.
 """
 
 from __future__ import annotations
@@ -14,7 +21,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import typing
-from collections.abc import Collection, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import MISSING, dataclass
 from typing import Any, Literal
 
@@ -23,12 +30,16 @@ __all__ = [
     "Option",
     "absolute_paths",
     "declared_options",
+    "from_values",
+    "group",
     "option",
     "option_like",
 ]
 
 #: The key of the :class:`Option` in a field's metadata.
 OPTION_KEY = "option"
+#: The key that marks a group field in its metadata (see :func:`group`).
+GROUP_KEY = "option_group"
 
 
 @dataclass(frozen=True)
@@ -73,6 +84,12 @@ def option(default: Any = MISSING, *, default_factory: Any = MISSING, **spec: An
     )
 
 
+def group(default_factory: Any = MISSING) -> Any:
+    """A dataclass field that holds a group of options: an instance of the option class
+    its type names, made by ``default_factory`` when not given (none: required)."""
+    return dataclasses.field(default_factory=default_factory, metadata={GROUP_KEY: True})
+
+
 def option_like(cls: type, name: str, *, help_prefix: str = "", **changes: Any) -> Any:
     """A dataclass field declared as field ``name`` of ``cls`` is: the same default and
     :class:`Option`, with ``changes`` to the Option (e.g. ``resumable``) and
@@ -92,7 +109,9 @@ class DeclaredOption:
 
     ``value_type`` is ``str``, ``int``, ``float`` or ``bool`` (of the items, for a list);
     ``multiple``: the field is a list; ``optional``: ``None`` is allowed; ``required``:
-    the field has no default (``default`` is then :data:`dataclasses.MISSING`).
+    the field has no default (``default`` is then :data:`dataclasses.MISSING`);
+    ``path``: the attributes that lead to the field from the class asked about (its
+    groups, then ``name``).
     """
 
     name: str
@@ -102,11 +121,18 @@ class DeclaredOption:
     required: bool
     default: Any
     spec: Option
+    path: tuple[str, ...]
 
     @property
     def long_flag(self) -> str:
         """``--flag`` on the command line."""
         return "--" + (self.spec.flag or self.name.replace("_", "-"))
+
+    def value_of(self, obj: Any) -> Any:
+        """The option's value in ``obj``, an instance of the class it was declared for."""
+        for attr in self.path:
+            obj = getattr(obj, attr)
+        return obj
 
 
 def _resolve_type(hint: Any) -> tuple[type, bool, bool]:
@@ -125,16 +151,30 @@ def _resolve_type(hint: Any) -> tuple[type, bool, bool]:
 
 
 def declared_options(cls: type, *, exclude: Collection[str] = ()) -> tuple[DeclaredOption, ...]:
-    """The fields of the dataclass ``cls`` (but those named in ``exclude``), in order,
-    with their :class:`Option`.
+    """The options of the dataclass ``cls`` (but those named in ``exclude``), in field
+    order, with their :class:`Option`; a group's options in its place.
 
-    Raises :class:`TypeError` for a field declared without :func:`option`, so that an
-    option cannot be added without its help and rules.
+    Raises :class:`TypeError` for a field declared neither with :func:`option` nor with
+    :func:`group`, so that an option cannot be added without its help and rules, and for two
+    options of the same name in different groups.
     """
+    out = _declared(cls, (), exclude)
+    names = [d.name for d in out]
+    if len(set(names)) != len(names):
+        twice = sorted({n for n in names if names.count(n) > 1})
+        raise TypeError(f"{cls.__name__} declares options {twice} more than once")
+    return tuple(out)
+
+
+def _declared(cls: type, prefix: tuple[str, ...], exclude: Collection[str]) -> list[DeclaredOption]:
+    """The options of ``cls`` but those in ``exclude``, reached along ``prefix``."""
     hints = typing.get_type_hints(cls)
-    out = []
+    out: list[DeclaredOption] = []
     for f in dataclasses.fields(cls):
         if f.name in exclude:
+            continue
+        if f.metadata.get(GROUP_KEY):
+            out.extend(_declared(hints[f.name], (*prefix, f.name), exclude))
             continue
         spec = f.metadata.get(OPTION_KEY)
         if not isinstance(spec, Option):
@@ -155,9 +195,28 @@ def declared_options(cls: type, *, exclude: Collection[str] = ()) -> tuple[Decla
                 required=default is MISSING,
                 default=default,
                 spec=spec,
+                path=(*prefix, f.name),
             )
         )
-    return tuple(out)
+    return out
+
+
+def from_values(cls: type, values: Mapping[str, Any], *, base: Any = None) -> Any:
+    """An instance of the option class ``cls`` with the options named in ``values`` (by
+    :attr:`DeclaredOption.name`; other keys are ignored) set to those values, the others
+    as in ``base`` (an instance of ``cls``) or, without one, their defaults. Groups are
+    built the same way (from ``base``'s groups with :func:`dataclasses.replace`)."""
+    hints = typing.get_type_hints(cls)
+    kwargs: dict[str, Any] = {}
+    for f in dataclasses.fields(cls):
+        inner = getattr(base, f.name) if base is not None else None
+        if f.metadata.get(GROUP_KEY):
+            kwargs[f.name] = from_values(hints[f.name], values, base=inner)
+        elif f.name in values:
+            kwargs[f.name] = values[f.name]
+    if base is not None:
+        return dataclasses.replace(base, **kwargs)
+    return cls(**kwargs)
 
 
 def absolute_paths(paths: Sequence[str]) -> list[str]:

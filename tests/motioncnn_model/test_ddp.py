@@ -33,6 +33,7 @@ dist = pytest.importorskip("torch.distributed")
 from motioncnn_model.checkpoint import load_checkpoint  # noqa: E402
 from motioncnn_model.config import TrainConfig  # noqa: E402
 from motioncnn_model.train import Trainer  # noqa: E402
+from rasterkit.options import from_values  # noqa: E402
 from rasterkit_cli.motioncnn import main  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[2]
@@ -46,10 +47,10 @@ TIMEOUT = 180  # s per launch, far above a run's time; ranks out of step would h
 
 @pytest.fixture(scope="session")
 def options(small_store: str, small_val_store: str) -> Any:
-    """The run's options as TrainConfig fields, as a factory (out, **overrides)."""
+    """The run's options by option name, as a factory (out, **overrides)."""
 
     def options(out: Path, **kw: Any) -> dict[str, Any]:
-        """The run's options, as TrainConfig fields."""
+        """The run's options by option name (as on the command line)."""
         base: dict[str, Any] = {
             "train": [small_store],
             "val": [small_val_store],
@@ -180,13 +181,13 @@ def test_two_ranks_match_one_process_with_the_global_batch(
     options, ddp_run: Path, tmp_path: Path
 ) -> None:
     single = tmp_path / "single"
-    summary = Trainer(TrainConfig(**options(single, batch_size=2 * BATCH))).fit()
+    summary = Trainer(from_values(TrainConfig, options(single, batch_size=2 * BATCH))).fit()
     assert summary["step"] == STEPS and summary["epoch"] == 1
 
     # rank 0 alone wrote the run directory
     assert set(os.listdir(ddp_run)) == {"config.json", "metrics.jsonl", "last.pt", "best.pt"}
     cfg = json.loads((ddp_run / "config.json").read_text())
-    assert cfg["resolved"]["world_size"] == 2 and cfg["options"]["batch_size"] == BATCH
+    assert cfg["resolved"]["world_size"] == 2 and cfg["options"]["optim"]["batch_size"] == BATCH
     assert cfg["resolved"]["batches_per_epoch"] == 5
 
     a, b = load_checkpoint(single / "last.pt"), load_checkpoint(ddp_run / "last.pt")
@@ -233,14 +234,14 @@ def _stop_worker(rank: int, opts: dict[str, Any], port: int) -> None:
     )
     torch.set_num_threads(1)
     with distributed("cpu"):
-        trainer = Trainer(TrainConfig(**opts))
+        trainer = Trainer(from_values(TrainConfig, opts))
         step = trainer.train_step
 
         def signalled_step(batch: Any) -> Any:
             loss = step(batch)
             torch.rand(1 + rank)  # draw from the RNGs, as dropout would
             np.random.random()  # noqa: NPY002
-            if rank == 1 and trainer.step == 2:  # the third step
+            if rank == 1 and trainer.position.step == 2:  # the third step
                 os.kill(os.getpid(), signal.SIGTERM)
             return loss
 
@@ -254,8 +255,8 @@ def _stop_worker(rank: int, opts: dict[str, Any], port: int) -> None:
         other = ckpt["rng_ranks"][1 - rank]["torch"]
         assert not torch.equal(other, mine["torch"])
         # A new trainer seeds every rank afresh; resuming gives each rank its own state.
-        resumed = Trainer(TrainConfig(**opts), resume=True)
-        assert resumed.step == 3
+        resumed = Trainer(from_values(TrainConfig, opts), resume=True)
+        assert resumed.position.step == 3
         assert torch.equal(torch.get_rng_state(), mine["torch"])
         np_key = np.random.get_state()[1]  # noqa: NPY002
         assert np.array_equal(np_key, mine["numpy"]["key"].numpy().astype(np.uint32))
@@ -336,5 +337,6 @@ def test_ddp_needs_torchrun(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> 
     monkeypatch.setenv("WORLD_SIZE", "2")
     result = _runner().invoke(main, ["train", "--train", "x.zarr", "--out", out])
     assert result.exit_code == 2 and "without --ddp" in result.output
+    config = from_values(TrainConfig, {"train": ["x.zarr"], "out": out})
     with pytest.raises(ValueError, match="no process group"):
-        Trainer(TrainConfig(train=["x.zarr"], out=out), rank=0, world_size=2)
+        Trainer(config, rank=0, world_size=2)

@@ -32,7 +32,7 @@ def test_predict_and_submit_refuse_duplicate_pairs(tmp_path):
             ConvertOptions(spec=get_preset("motioncnn")),
         )
     store = open_store(tmp_path / "s.zarr")
-    model = MotionCNN("resnet18", in_channels=len(store.channel_names), pretrained=False)
+    model = MotionCNN("resnet18", in_channels=len(store.channel_names))
     with pytest.raises(PredictionMismatchError, match="pairs more than once"):
         predict(model, str(tmp_path / "s.zarr"), device="cpu")
     n = len(store)

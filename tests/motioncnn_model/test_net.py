@@ -1,4 +1,5 @@
-"""MotionCNN: output shapes for the paper's backbones, any timm name, local weights."""
+"""MotionCNN: output shapes for the paper's backbones, any timm name, local weights
+(loaded by motioncnn_model.checkpoint, never by the constructor)."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from motioncnn_model.checkpoint import load_weights  # noqa: E402
 from motioncnn_model.model import (  # noqa: E402
     MotionCNN,
     import_timm,
@@ -61,7 +63,12 @@ def test_local_backbone_weights_are_adapted(tmp_path: Path) -> None:
     imagenet_like = timm.create_model("resnet18", pretrained=False)  # 3 channels, 1000 classes
     path = tmp_path / "resnet18.pth"
     torch.save(imagenet_like.state_dict(), path)
-    model = MotionCNN("resnet18", in_channels=25, weights=path)
+    torch.manual_seed(3)
+    model = load_weights(MotionCNN("resnet18", in_channels=25), path)
+    after_loading = torch.rand(4)
+    torch.manual_seed(3)
+    MotionCNN("resnet18", in_channels=25)
+    assert torch.equal(torch.rand(4), after_loading)  # loading draws no random numbers
     src = imagenet_like.state_dict()
     got = model.backbone.state_dict()
     assert torch.equal(got["layer3.1.conv2.weight"], src["layer3.1.conv2.weight"])
@@ -76,10 +83,18 @@ def test_full_model_weights_round_trip(tmp_path: Path) -> None:
     model = MotionCNN("test_resnet", in_channels=25).eval()
     path = tmp_path / "motioncnn.pt"
     torch.save(model.state_dict(), path)
-    again = MotionCNN("test_resnet", in_channels=25, weights=path).eval()
+    again = load_weights(MotionCNN("test_resnet", in_channels=25), path).eval()
     x = torch.rand(2, 25, 64, 64)
     with torch.no_grad():
         a, b = model(x), again(x)
     assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
-    with pytest.raises(FileNotFoundError):
-        MotionCNN("test_resnet", in_channels=25, weights=tmp_path / "missing.pt")
+    with pytest.raises(FileNotFoundError, match="weights file not found"):
+        load_weights(MotionCNN("test_resnet", in_channels=25), tmp_path / "missing.pt")
+
+
+def test_no_weights_keep_the_random_initialisation() -> None:
+    torch.manual_seed(4)
+    model = MotionCNN("test_resnet", in_channels=25)
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    assert load_weights(model) is model
+    assert all(torch.equal(v, before[k]) for k, v in model.state_dict().items())

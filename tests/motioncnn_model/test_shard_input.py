@@ -29,6 +29,7 @@ from rasterkit import shard_index  # noqa: E402
 from rasterkit.convert import ConvertOptions, convert  # noqa: E402
 from rasterkit.errors import CorruptRecordError  # noqa: E402
 from rasterkit.frame import local_to_world  # noqa: E402
+from rasterkit.options import from_values  # noqa: E402
 from rasterkit.presets import PRESETS, RasterSpec, get_preset  # noqa: E402
 from rasterkit.scene import N_HISTORY  # noqa: E402
 from rasterkit.shard_index import ShardIndexError  # noqa: E402
@@ -48,7 +49,8 @@ def _private_cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
 
 @pytest.fixture
 def config(small_store: str) -> Any:
-    """A TrainConfig for a short CPU run on the small store, as a factory."""
+    """A TrainConfig for a short CPU run on the small store, as a factory (out,
+    **overrides by option name)."""
 
     def make(out: Path, **kw: Any) -> TrainConfig:
         base: dict[str, Any] = {
@@ -67,7 +69,7 @@ def config(small_store: str) -> Any:
             "tensorboard": False,
             "progress": False,
         }
-        return TrainConfig(**{**base, **kw})
+        return from_values(TrainConfig, {**base, **kw})
 
     return make
 
@@ -504,7 +506,8 @@ def test_cli_trains_predicts_and_evaluates_from_shards(
                  "--preset", "test-64", "--steps", "2", "--workers", "1", "--aug-rotate", "10",
                  "--no-tensorboard", "--no-progress", "--val-every", "0"])  # fmt: skip
         cfg = json.loads((run / "config.json").read_text())
-        assert cfg["options"]["preset"] == "test-64" and cfg["options"]["aug_rotate"] == 10
+        options = cfg["options"]
+        assert options["data"]["preset"] == "test-64" and options["augment"]["aug_rotate"] == 10
         spec = {**cfg["resolved"]["raster_spec"], "preset": "motioncnn"}  # renamed, same spec
         assert spec == open_store(small_store).raster_spec
         (prov,) = cfg["stores"]["train"]

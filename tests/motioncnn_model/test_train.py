@@ -28,7 +28,7 @@ from motioncnn_model.config import FIXED_ON_RESUME, TrainConfig, check_resume  #
 from motioncnn_model.files import atomic_link  # noqa: E402
 from motioncnn_model.train import Trainer  # noqa: E402
 from rasterkit.executors import SINGLE_THREAD_ENV  # noqa: E402
-from rasterkit.options import declared_options, option  # noqa: E402
+from rasterkit.options import declared_options, from_values, option  # noqa: E402
 from rasterkit.store import open_store  # noqa: E402
 from rasterkit_cli.motioncnn import main  # noqa: E402
 from rasterkit_cli.options import config_options, config_values  # noqa: E402
@@ -38,7 +38,8 @@ REPO = Path(__file__).resolve().parents[2]
 
 @pytest.fixture(scope="session")
 def config(small_store: str) -> Any:
-    """A TrainConfig for a short CPU run, as a factory (out, **overrides)."""
+    """A TrainConfig for a short CPU run, as a factory (out, **overrides by option name,
+    as on the command line)."""
 
     def config(out: Path, **kw: Any) -> TrainConfig:
         base: dict[str, Any] = {
@@ -58,7 +59,7 @@ def config(small_store: str) -> Any:
             "progress": False,
         }
         base.update(kw)
-        return TrainConfig(**base)
+        return from_values(TrainConfig, base)
 
     return config
 
@@ -104,7 +105,7 @@ def test_resume_after_kill_equals_uninterrupted(config, one_thread, tmp_path: Pa
     step = trainer.train_step
 
     def dying_step(batch: Any) -> Any:
-        if trainer.step == 6:  # after the step-4 checkpoint, in the second epoch
+        if trainer.position.step == 6:  # after the step-4 checkpoint, in the second epoch
             raise Crash
         return step(batch)
 
@@ -262,8 +263,9 @@ def test_train_cli_end_to_end(small_store, small_val_store, tmp_path: Path) -> N
     assert all(np.isfinite(r["loss"]) and r["n"] == 14 for r in vals)
     assert all(r["samples_per_s"] > 0 and r["lr"] <= 1e-3 for r in records if r["kind"] == "train")
     cfg = json.loads((run / "config.json").read_text())
-    assert cfg["options"]["backbone"] == "test_resnet" and cfg["options"]["lr"] == 1e-3
-    assert cfg["options"]["t0"] == 11350 and cfg["options"]["weight_decay"] == 1e-2
+    options = cfg["options"]
+    assert options["model"]["backbone"] == "test_resnet" and options["optim"]["lr"] == 1e-3
+    assert options["schedule"]["t0"] == 11350 and options["optim"]["weight_decay"] == 1e-2
     assert cfg["resolved"]["in_channels"] == 25
     prov = cfg["stores"]["train"][0]
     assert prov["n_samples"] == 42 and prov["attrs"]["raster"]["preset"] == "motioncnn"
@@ -413,10 +415,12 @@ def _another(value: Any, field_type: type) -> Any:
 
 
 def test_resume_check_covers_exactly_the_fields_declared_not_resumable() -> None:
-    saved = TrainConfig(train=["/a.zarr"], out="/run").to_dict()
+    base = from_values(TrainConfig, {"train": ["/a.zarr"], "out": "/run"})
+    saved = base.to_dict()
     fixed = set()
     for d in declared_options(TrainConfig):
-        changed = TrainConfig.from_dict({**saved, d.name: _another(saved[d.name], d.value_type)})
+        value = _another(d.value_of(base), d.value_type)
+        changed = from_values(TrainConfig, {d.name: value}, base=base)
         try:
             check_resume(saved, changed)
         except ValueError as exc:
