@@ -5,6 +5,9 @@
   store; the evaluation modules (metrics, evaluate, submission) never import torch.
   Each rule is checked twice: in the source (every ``import`` statement, including the
   ones inside functions) and in a fresh interpreter (what importing really pulls in).
+* No import cycles where one module stands below another (:data:`BELOW`): the record
+  readers below ``rasterkit.womd.formats``, ``motioncnn_model.train_loop`` below
+  ``motioncnn_model.train``.
 * Packaging: every package folder is listed in ``pyproject.toml``.
 """
 
@@ -111,13 +114,32 @@ def test_import_rules_in_the_source(who, forbidden, why) -> None:
     assert not offending, f"{why}: {offending}"
 
 
-def test_record_readers_stand_below_the_reader_of_either_format() -> None:
-    """detect, parse and scenario never import formats (which imports them): no cycle.
-    In the source only: the ``rasterkit.womd`` package itself imports every reader."""
-    all_modules = modules("rasterkit")
-    for name in ("rasterkit.womd.detect", "rasterkit.womd.parse", "rasterkit.womd.scenario"):
-        imported = imported_names(all_modules[name], name)
-        assert "rasterkit.womd.formats" not in imported, name
+#: Modules that stand below another, which imports them: they never import it (not
+#: even for type hints), so the two make no import cycle. Checked in the source only: a
+#: package's ``__init__`` may import every module of it.
+BELOW = [
+    # (lower modules, upper module, why)
+    (
+        ("rasterkit.womd.detect", "rasterkit.womd.parse", "rasterkit.womd.scenario"),
+        "rasterkit.womd.formats",
+        "the record readers stand below the reader of either format",
+    ),
+    (
+        ("motioncnn_model.train_loop",),
+        "motioncnn_model.train",
+        "the step loop drives a TrainingRun; the trainer (which is one) imports the loop",
+    ),
+]
+
+
+@pytest.mark.parametrize(
+    ("lower", "upper", "why"), BELOW, ids=["womd-readers-below-formats", "train-loop-below-train"]
+)
+def test_no_import_cycle(lower: tuple[str, ...], upper: str, why: str) -> None:
+    all_modules = {**modules("rasterkit"), **modules("motioncnn_model")}
+    assert upper in all_modules
+    offending = [name for name in lower if upper in imported_names(all_modules[name], name)]
+    assert not offending, f"{why}: {offending} import {upper}"
 
 
 _PROBE = """

@@ -21,10 +21,18 @@ torch = pytest.importorskip("torch")
 from motioncnn_model.checkpoint import (  # noqa: E402
     atomic_save,
     load_checkpoint,
+    load_model,
     rng_state,
     set_rng_state,
 )
-from motioncnn_model.config import FIXED_ON_RESUME, TrainConfig, check_resume  # noqa: E402
+from motioncnn_model.config import (  # noqa: E402
+    FIXED_ON_RESUME,
+    PAPER_RECIPE,
+    DataConfig,
+    RuntimeConfig,
+    TrainConfig,
+    check_resume,
+)
 from motioncnn_model.files import atomic_link  # noqa: E402
 from motioncnn_model.train import Trainer  # noqa: E402
 from rasterkit.executors import SINGLE_THREAD_ENV  # noqa: E402
@@ -469,6 +477,75 @@ def test_a_declared_field_is_all_a_new_option_needs() -> None:
     assert _runner().invoke(command, ["--size", "0"]).exit_code == 2  # min=1
     assert _runner().invoke(command, ["--mode", "c"]).exit_code == 2  # choices
     assert [d.name for d in declared_options(Toy) if not d.spec.resumable] == ["stores"]
+
+
+def test_the_config_is_frozen_and_its_defaults_are_the_papers_recipe() -> None:
+    import dataclasses
+
+    assert PAPER_RECIPE.model.backbone == "xception71" and PAPER_RECIPE.model.n_modes == 6
+    optim, schedule = PAPER_RECIPE.optim, PAPER_RECIPE.schedule
+    assert (optim.batch_size, optim.lr, optim.weight_decay) == (48, 1e-3, 1e-2)
+    assert (schedule.t0, schedule.t_mult, schedule.eta_min) == (11_350, 1, 1e-5)
+    assert optim.loss_normalize == "none" and schedule.steps is None  # DEFAULT_STEPS
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        PAPER_RECIPE.optim.lr = 1.0  # type: ignore[misc]
+    run = dataclasses.replace(
+        PAPER_RECIPE, data=DataConfig(train=["/a.zarr"]), runtime=RuntimeConfig(out="/run")
+    )
+    assert run.model == PAPER_RECIPE.model and run.data.train == ["/a.zarr"]
+    # the CLI's flat options and the grouped config hold the same values
+    flat = {d.name: d.value_of(run) for d in declared_options(TrainConfig)}
+    assert from_values(TrainConfig, flat) == run == TrainConfig.from_dict(run.to_dict())
+
+
+def _flat_options(train: str, out: str) -> dict[str, Any]:
+    """A run's options as runs wrote them (config.json, checkpoints) before the options
+    were grouped: one flat dict, in the old key order."""
+    return {
+        "train": [train], "out": out, "val": [], "preset": "motioncnn", "layers": None,
+        "params": [], "selection": "tracks_to_predict", "limit": None, "version": None,
+        "input_format": "auto", "skip_bad_records": False, "scene_limits": [],
+        "shuffle_window": 4, "backbone": "test_resnet", "pretrained": False,
+        "weights": None, "n_modes": 6, "batch_size": 8, "lr": 1e-3, "weight_decay": 1e-2,
+        "t0": 11350, "t_mult": 1, "eta_min": 1e-5, "steps": 2, "epochs": None,
+        "val_every": 0, "val_limit": None, "val_batch_size": None, "train_fraction": None,
+        "checkpoint_every": 4, "log_every": 1, "workers": 0, "transport": "auto",
+        "seed": 3, "device": "cpu", "amp": None, "channels_last": None, "compile": False,
+        "loss_normalize": "none", "transpose_hw": True, "mirror_p": 0.5,
+        "aug_rotate": 0.0, "aug_shift": 0.0, "grad_clip": None, "tensorboard": False,
+        "progress": False,
+    }  # fmt: skip
+
+
+def test_runs_written_with_flat_options_load_predict_and_resume(
+    config, small_store: str, tmp_path: Path
+) -> None:
+    out = tmp_path / "run"
+    Trainer(config(out, steps=2, transpose_hw=True)).fit()
+    flat = _flat_options(small_store, str(out))
+    # the run as an older version wrote it: flat options in last.pt and config.json
+    ckpt = torch.load(out / "last.pt", weights_only=True)
+    torch.save({**ckpt, "config": flat}, out / "last.pt")
+    doc = json.loads((out / "config.json").read_text())
+    (out / "config.json").write_text(json.dumps({**doc, "options": flat}))
+
+    model, options = load_model(out / "last.pt")
+    assert model.config["backbone"] == "test_resnet" and not model.training
+    assert options.model.transpose_hw is True and options.data.preset == "motioncnn"
+    assert options.data.train == [small_store] and options.optim.batch_size == 8
+    check_resume(flat, options)
+    with pytest.raises(ValueError, match=r"lr: 0\.001 -> 0\.5"):
+        check_resume(flat, from_values(TrainConfig, {"lr": 0.5}, base=options))
+
+    preds = tmp_path / "preds.npz"
+    args = ["predict", "--store", small_store, "--checkpoint", str(out / "last.pt")]
+    result = _runner().invoke(main, [*args, "-o", str(preds), "--device", "cpu"])
+    assert result.exit_code == 0, result.output
+    result = _runner().invoke(main, ["train", "--out", str(out), "--resume", "--steps", "3"])
+    assert result.exit_code == 0, result.output
+    assert load_checkpoint(out / "last.pt")["step"] == 3
+    saved = json.loads((out / "config.json").read_text())["options"]
+    assert saved["model"]["transpose_hw"] is True and saved["schedule"]["steps"] == 3
 
 
 def test_every_command_that_writes_takes_o_out() -> None:
