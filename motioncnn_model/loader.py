@@ -2,46 +2,11 @@
 
 :class:`BatchLoader` iterates an :class:`~motioncnn_model.sampler.EpochBatchSampler`'s
 batches of a :class:`~motioncnn_model.dataset.SampleDataset` (stores, or TFRecord shards
-rasterized by the workers) and yields them on the target device: ``raster`` float32
-``uint8 / 255`` (the authors' only normalisation; ``normalize=False`` keeps uint8),
-``future_xy``, ``future_valid`` on the device, ``index``, ``current_xy`` and ``yaw``
-(the agent frame of each sample) on the CPU. Rasters cross the process boundary and the
-PCIe bus as uint8 and are converted on the device.
-
-Work items: a worker gets one *window* of the sampler's consecutive batches at a time
-(:meth:`~motioncnn_model.sampler.EpochBatchSampler.windows`; one batch for stores) and
-returns its batches together, so a shard worker parses each scene of the window once.
-
-How rasters travel (``transport``; profiled with ``benchmarks/loader.py``, figures in
-docs/performance.md). Handing a whole uint8 batch from a worker to the main process
-costs more than decoding it, and so does page-faulting a fresh batch-sized buffer per
-batch. So by default (``"compressed"``) DataLoader workers read only the *compressed*
-inner chunks of the store's shards (a few KB per sample, one read each:
-:meth:`rasterkit.store.Store.compressed_rasters`) and the main process decodes them
-with a thread pool (zstd releases the GIL) straight into reused host buffers (on CUDA:
-pinned memory from torch's caching host allocator), in a background thread that
-overlaps with the training step. ``"packed"`` (used when a store cannot hand out its
-chunks, e.g. a remote fsspec store) decodes in the workers and bit-packs the channels
-that hold only 0/255 (checked per batch, so it is lossless for any raster), which the
-GPU unpacks. ``"raw"`` hands full uint8 batches (for comparison). All three give
-identical batches.
-
-The authors' input transpose: their code feeds ``raster.transpose(2, 1, 0)`` of an
-(H, W, C) image, i.e. (C, W, H), so their network sees x along the rows. This is only a
-fixed permutation (a CNN trained from scratch does equally well either way); it matters
-to reproduce their runs exactly or to load their weights. ``transpose_hw=True`` applies
-it (on the device); the default keeps the store's (C, H, W).
-
-Augmentation (off by default): ``mirror_p`` mirrors a sample about the agent's heading
-axis with that probability (raster rows flipped, ``future_xy[..., 1]`` negated; needs
-the target pixel on the middle row, as in the MotionCNN geometry). Note that mirroring
-turns right-hand traffic into left-hand traffic. ``rotate_deg`` and ``shift_m`` (shard
-input only: the raster is drawn again) turn and shift each sample's agent frame
-(:class:`~motioncnn_model.augment.FrameAugment`); the workers draw raster, history and
-targets from the moved frame, and the batch's ``current_xy``/``yaw`` are that frame's.
-Each sample's draws are a hash of ``(seed, epoch, sample index)``
-(:func:`~motioncnn_model.augment.uniform`): resumed runs see the same flips and frames,
-and so do runs on any number of ranks, workers or with any batch size.
+rasterized by the workers) and yields them on the target device, with the input
+transpose and augmentation of the run. What a batch holds, how rasters travel
+(``transport``), the authors' transpose and the augmentation are specified in
+docs/model.md ("The loader", "Augmentation that a store cannot give"); the transports
+are profiled with ``benchmarks/loader.py`` (figures in docs/performance.md).
 """
 
 from __future__ import annotations
@@ -171,7 +136,7 @@ class _Failed:
 
 
 class BatchLoader:
-    """Batches of ``sampler`` from ``dataset``, delivered on ``device`` (module doc).
+    """Batches of ``sampler`` from ``dataset``, delivered on ``device`` (see docs/model.md).
 
     Args:
         dataset: the samples.
@@ -181,7 +146,7 @@ class BatchLoader:
         num_workers: DataLoader worker processes (0: read in this process).
         transport: ``"auto"`` (the rasters' choice: for stores compressed chunks where
             every store supports it, else packed; for shards raw), ``"compressed"``,
-            ``"packed"`` or ``"raw"`` (module doc).
+            ``"packed"`` or ``"raw"`` (docs/model.md, "The loader").
         decode_threads: threads decoding compressed chunks in this process
             (default ``min(4, CPUs)``).
         prefetch: batches prepared ahead (per worker, and in this process).

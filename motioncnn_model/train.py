@@ -154,7 +154,7 @@ def _seed_everything(seed: int) -> None:
 
 
 class Trainer:
-    """One training run (see the module doc). ``fit()`` runs it to the end.
+    """One training run (docs/model.md, "Training"). ``fit()`` runs it to the end.
 
     Inside :func:`~motioncnn_model.distributed.distributed` (an initialised process
     group) the run is DDP: rank and world size come from the process group, and every
