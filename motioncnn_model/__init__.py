@@ -5,7 +5,8 @@ cheap (no torch); the submodules need torch and timm (the ``model`` extra):
 
 * :mod:`motioncnn_model.model` -- :class:`~motioncnn_model.model.MotionCNN`: a timm
   backbone (``num_classes=0``, pooled features) and one linear layer to K confidence
-  logits and K x 80 x 2 coordinates. ``weights=PATH`` loads local weights (no network).
+  logits and K x 80 x 2 coordinates (the architecture only: weights are loaded by
+  :mod:`motioncnn_model.checkpoint`).
 * :mod:`motioncnn_model.loss` -- :func:`~motioncnn_model.loss.mixture_nll`, the NLL of a
   mixture of unit-covariance Gaussians. Default ``normalize="none"``: the authors'
   unnormalised sum over valid steps (the objective behind the published numbers, and
@@ -23,15 +24,17 @@ cheap (no torch); the submodules need torch and timm (the ``model`` extra):
   there: :mod:`motioncnn_model.transport`); :mod:`motioncnn_model.augment` -- the
   per-sample seeded draws and the frame augmentation of shard input.
 * :mod:`motioncnn_model.config` -- :class:`~motioncnn_model.config.TrainConfig`, every
-  training option declared once (help, default, whether a resume may change it), and
-  the resume rules.
+  training option declared once (help, default, whether a resume may change it) in
+  frozen groups (data, model, optim, schedule, loop, augment, runtime), the paper's
+  recipe :data:`~motioncnn_model.config.PAPER_RECIPE`, and the resume rules.
 * :mod:`motioncnn_model.train` -- the paper's recipe as a resumable
   :class:`~motioncnn_model.train.Trainer` (``motioncnn train``); its step loop is
   :mod:`motioncnn_model.train_loop`, its records :mod:`motioncnn_model.run_log`, its
   validation pass :mod:`motioncnn_model.validation`.
 * :mod:`motioncnn_model.distributed` -- torchrun's process group and the collectives of
   a DDP run.
-* :mod:`motioncnn_model.checkpoint` -- atomic checkpoints, RNG state, ``load_model``.
+* :mod:`motioncnn_model.checkpoint` -- atomic checkpoints, RNG state, and weights into a
+  model: ``load_model`` (a checkpoint), ``load_weights`` (a weights file, timm's).
 * :mod:`motioncnn_model.predict` -- per-sample predictions in the agent and world frames
   (``motioncnn predict``).
 * :mod:`motioncnn_model.metrics` -- the Waymo motion metrics (numpy).
