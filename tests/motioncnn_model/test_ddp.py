@@ -37,6 +37,14 @@ from rasterkit.options import from_values  # noqa: E402
 from rasterkit_cli.motioncnn import main  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[2]
+
+
+def repo_pythonpath() -> str:
+    """A subprocess's PYTHONPATH: this repository first, then the caller's (which may
+    say where ``rasterkit_cli`` comes from)."""
+    return os.pathsep.join(p for p in (str(REPO), os.environ.get("PYTHONPATH")) if p)
+
+
 GLOO = dist.is_available() and dist.is_gloo_available()
 needs_gloo = pytest.mark.skipif(not GLOO, reason="torch.distributed with gloo is unavailable")
 BACKBONE = "test_convnext"  # a tiny timm ConvNeXt: LayerNorm, no batch norm
@@ -119,7 +127,7 @@ def start_torchrun(args: list[str], nproc: int = 2) -> subprocess.Popen[str]:
         "--ddp",
         *args,
     ]
-    env = {**os.environ, **loopback_env(), "PYTHONPATH": str(REPO)}
+    env = {**os.environ, **loopback_env(), "PYTHONPATH": repo_pythonpath()}
     for key in ("RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT"):
         env.pop(key, None)
     return subprocess.Popen(

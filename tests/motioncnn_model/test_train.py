@@ -44,6 +44,12 @@ from rasterkit_cli.options import config_options, config_values  # noqa: E402
 REPO = Path(__file__).resolve().parents[2]
 
 
+def repo_pythonpath() -> str:
+    """A subprocess's PYTHONPATH: this repository first, then the caller's (which may
+    say where ``rasterkit_cli`` comes from)."""
+    return os.pathsep.join(p for p in (str(REPO), os.environ.get("PYTHONPATH")) if p)
+
+
 @pytest.fixture(scope="session")
 def config(small_store: str) -> Any:
     """A TrainConfig for a short CPU run, as a factory (out, **overrides by option name,
@@ -84,7 +90,7 @@ def one_thread() -> Any:
 
 def subprocess_env() -> dict[str, str]:
     """The environment of a training subprocess: one thread (see :func:`one_thread`)."""
-    return {**os.environ, **SINGLE_THREAD_ENV, "PYTHONPATH": str(REPO)}
+    return {**os.environ, **SINGLE_THREAD_ENV, "PYTHONPATH": repo_pythonpath()}
 
 
 def train_losses(run: Path) -> dict[int, float]:
@@ -580,7 +586,7 @@ def test_the_library_does_not_import_the_command_line() -> None:
     proc = subprocess.run(
         [sys.executable, "-m", "motioncnn_model.train"],
         cwd=REPO,
-        env={**os.environ, "PYTHONPATH": str(REPO)},
+        env={**os.environ, "PYTHONPATH": repo_pythonpath()},
         capture_output=True,
         text=True,
         timeout=120,
