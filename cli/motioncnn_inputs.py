@@ -16,10 +16,9 @@ from typing import Any, TypeVar
 
 import click
 
-from motioncnn_model.config import TrainConfig
+from motioncnn_model.config import DataConfig, TrainConfig
 from motioncnn_model.predictions import Predictions
 from rasterkit.options import declared_options
-from rasterkit.presets import SpecOptions
 from rasterkit.reading import ConvertOptions
 from rasterkit.sample_index import SampleSource
 from rasterkit_cli.options import config_options, given_on_command_line
@@ -88,7 +87,7 @@ def convert_options(
     ctx: click.Context,
     values: Mapping[str, Any],
     paths: Sequence[str],
-    trained: Mapping[str, Any] | None = None,
+    trained: TrainConfig | None = None,
 ) -> ConvertOptions | None:
     """The conversion options of :func:`shard_options`' values for reading ``paths``;
     None where they are stores (which carry their own spec: giving these options then
@@ -113,19 +112,16 @@ def convert_options(
                 "shard input; a store carries the spec and selection it was converted with"
             )
         return None
-    spec = {k: values[k] for k in SPEC_FIELDS}
+    read = {k: values[k] for k in READ_FIELDS}
     for k in SPEC_FIELDS:
-        if trained is not None and k not in given and trained.get(k) is not None:
-            spec[k] = trained[k]
+        if trained is not None and k not in given and getattr(trained.data, k) is not None:
+            read[k] = getattr(trained.data, k)
     try:
-        raster_spec = SpecOptions(spec["preset"], spec["layers"], list(spec["params"])).spec()
+        return DataConfig(train=list(paths), **read).convert_options()
     except ParamSyntaxError as exc:
         raise click.BadParameter(str(exc), param_hint="--param") from None
     except LayerError as exc:
         raise click.ClickException(str(exc)) from None
-    read = {k: values[k] for k in READ_FIELDS if k not in SPEC_FIELDS}
-    read["scene_limits"] = list(read["scene_limits"])
-    return ConvertOptions(spec=raster_spec, **read)
 
 
 def predictions_option(required: bool = True) -> Callable[[F], F]:
@@ -182,7 +178,7 @@ def load_predictions(
         from motioncnn_model.predict import predict
 
         model, config, dev = loaded
-        raw = predict(model, store, device=dev, transpose_hw=bool(config.get("transpose_hw")))
+        raw = predict(model, store, device=dev, transpose_hw=config.model.transpose_hw)
         return Predictions.load(raw)
     try:
         return Predictions.load(predictions_path)

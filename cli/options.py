@@ -4,8 +4,10 @@ from an option dataclass.
 :func:`config_options` turns every field of a dataclass declared with
 :func:`rasterkit.options.option` into a click option and :func:`config_values` maps the
 arguments back; the other decorators are the shared options (``-o/--out``, ``--device``,
-``--workers``, ``--batch-size``). This module imports no torch: ``motioncnn --help``
-stays fast.
+``--workers``, ``--batch-size``). A grouped options class (the groups of
+:class:`~motioncnn_model.config.TrainConfig`) is flattened here, and only here: one
+option per field of every group; :func:`rasterkit.options.from_values` builds the
+grouped object back. This module imports no torch: ``motioncnn --help`` stays fast.
 
 Specification: docs/model.md, "Training" (the paragraph on how options are declared).
 """

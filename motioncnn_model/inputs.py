@@ -18,7 +18,7 @@ from typing import Any
 
 from motioncnn_model.dataset import SampleDataset, StoreDataset
 from motioncnn_model.shard_dataset import ShardDataset
-from rasterkit.inputs import classify_inputs
+from rasterkit.inputs import Inputs, classify_inputs
 from rasterkit.reading import ConvertOptions
 from rasterkit.shard_index import ShardIndex
 from rasterkit.shard_samples import ShardSamples
@@ -28,7 +28,13 @@ __all__ = ["InputLike", "open_dataset"]
 
 #: What :func:`open_dataset` takes: paths/URLs/globs, opened stores or shards, a dataset.
 InputLike = (
-    str | os.PathLike[str] | Store | ShardSamples | SampleDataset | Sequence[str | os.PathLike[str]]
+    str
+    | os.PathLike[str]
+    | Store
+    | ShardSamples
+    | SampleDataset
+    | Inputs
+    | Sequence[str | os.PathLike[str]]
 )
 
 
@@ -55,7 +61,7 @@ def open_dataset(
         return inputs
     if isinstance(inputs, ShardSamples):
         return ShardDataset(inputs)
-    found = classify_inputs(inputs)
+    found = inputs if isinstance(inputs, Inputs) else classify_inputs(inputs)
     if found.stores:
         return StoreDataset(found.items)
     return ShardDataset.open(

@@ -21,14 +21,22 @@ torch = pytest.importorskip("torch")
 from motioncnn_model.checkpoint import (  # noqa: E402
     atomic_save,
     load_checkpoint,
+    load_model,
     rng_state,
     set_rng_state,
 )
-from motioncnn_model.config import FIXED_ON_RESUME, TrainConfig, check_resume  # noqa: E402
+from motioncnn_model.config import (  # noqa: E402
+    FIXED_ON_RESUME,
+    PAPER_RECIPE,
+    DataConfig,
+    RuntimeConfig,
+    TrainConfig,
+    check_resume,
+)
 from motioncnn_model.files import atomic_link  # noqa: E402
 from motioncnn_model.train import Trainer  # noqa: E402
 from rasterkit.executors import SINGLE_THREAD_ENV  # noqa: E402
-from rasterkit.options import declared_options, option  # noqa: E402
+from rasterkit.options import declared_options, from_values, option  # noqa: E402
 from rasterkit.store import open_store  # noqa: E402
 from rasterkit_cli.motioncnn import main  # noqa: E402
 from rasterkit_cli.options import config_options, config_values  # noqa: E402
@@ -36,9 +44,16 @@ from rasterkit_cli.options import config_options, config_values  # noqa: E402
 REPO = Path(__file__).resolve().parents[2]
 
 
+def repo_pythonpath() -> str:
+    """A subprocess's PYTHONPATH: this repository first, then the caller's (which may
+    say where ``rasterkit_cli`` comes from)."""
+    return os.pathsep.join(p for p in (str(REPO), os.environ.get("PYTHONPATH")) if p)
+
+
 @pytest.fixture(scope="session")
 def config(small_store: str) -> Any:
-    """A TrainConfig for a short CPU run, as a factory (out, **overrides)."""
+    """A TrainConfig for a short CPU run, as a factory (out, **overrides by option name,
+    as on the command line)."""
 
     def config(out: Path, **kw: Any) -> TrainConfig:
         base: dict[str, Any] = {
@@ -58,7 +73,7 @@ def config(small_store: str) -> Any:
             "progress": False,
         }
         base.update(kw)
-        return TrainConfig(**base)
+        return from_values(TrainConfig, base)
 
     return config
 
@@ -75,7 +90,7 @@ def one_thread() -> Any:
 
 def subprocess_env() -> dict[str, str]:
     """The environment of a training subprocess: one thread (see :func:`one_thread`)."""
-    return {**os.environ, **SINGLE_THREAD_ENV, "PYTHONPATH": str(REPO)}
+    return {**os.environ, **SINGLE_THREAD_ENV, "PYTHONPATH": repo_pythonpath()}
 
 
 def train_losses(run: Path) -> dict[int, float]:
@@ -104,7 +119,7 @@ def test_resume_after_kill_equals_uninterrupted(config, one_thread, tmp_path: Pa
     step = trainer.train_step
 
     def dying_step(batch: Any) -> Any:
-        if trainer.step == 6:  # after the step-4 checkpoint, in the second epoch
+        if trainer.position.step == 6:  # after the step-4 checkpoint, in the second epoch
             raise Crash
         return step(batch)
 
@@ -262,8 +277,9 @@ def test_train_cli_end_to_end(small_store, small_val_store, tmp_path: Path) -> N
     assert all(np.isfinite(r["loss"]) and r["n"] == 14 for r in vals)
     assert all(r["samples_per_s"] > 0 and r["lr"] <= 1e-3 for r in records if r["kind"] == "train")
     cfg = json.loads((run / "config.json").read_text())
-    assert cfg["options"]["backbone"] == "test_resnet" and cfg["options"]["lr"] == 1e-3
-    assert cfg["options"]["t0"] == 11350 and cfg["options"]["weight_decay"] == 1e-2
+    options = cfg["options"]
+    assert options["model"]["backbone"] == "test_resnet" and options["optim"]["lr"] == 1e-3
+    assert options["schedule"]["t0"] == 11350 and options["optim"]["weight_decay"] == 1e-2
     assert cfg["resolved"]["in_channels"] == 25
     prov = cfg["stores"]["train"][0]
     assert prov["n_samples"] == 42 and prov["attrs"]["raster"]["preset"] == "motioncnn"
@@ -413,10 +429,12 @@ def _another(value: Any, field_type: type) -> Any:
 
 
 def test_resume_check_covers_exactly_the_fields_declared_not_resumable() -> None:
-    saved = TrainConfig(train=["/a.zarr"], out="/run").to_dict()
+    base = from_values(TrainConfig, {"train": ["/a.zarr"], "out": "/run"})
+    saved = base.to_dict()
     fixed = set()
     for d in declared_options(TrainConfig):
-        changed = TrainConfig.from_dict({**saved, d.name: _another(saved[d.name], d.value_type)})
+        value = _another(d.value_of(base), d.value_type)
+        changed = from_values(TrainConfig, {d.name: value}, base=base)
         try:
             check_resume(saved, changed)
         except ValueError as exc:
@@ -467,6 +485,75 @@ def test_a_declared_field_is_all_a_new_option_needs() -> None:
     assert [d.name for d in declared_options(Toy) if not d.spec.resumable] == ["stores"]
 
 
+def test_the_config_is_frozen_and_its_defaults_are_the_papers_recipe() -> None:
+    import dataclasses
+
+    assert PAPER_RECIPE.model.backbone == "xception71" and PAPER_RECIPE.model.n_modes == 6
+    optim, schedule = PAPER_RECIPE.optim, PAPER_RECIPE.schedule
+    assert (optim.batch_size, optim.lr, optim.weight_decay) == (48, 1e-3, 1e-2)
+    assert (schedule.t0, schedule.t_mult, schedule.eta_min) == (11_350, 1, 1e-5)
+    assert optim.loss_normalize == "none" and schedule.steps is None  # DEFAULT_STEPS
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        PAPER_RECIPE.optim.lr = 1.0  # type: ignore[misc]
+    run = dataclasses.replace(
+        PAPER_RECIPE, data=DataConfig(train=["/a.zarr"]), runtime=RuntimeConfig(out="/run")
+    )
+    assert run.model == PAPER_RECIPE.model and run.data.train == ["/a.zarr"]
+    # the CLI's flat options and the grouped config hold the same values
+    flat = {d.name: d.value_of(run) for d in declared_options(TrainConfig)}
+    assert from_values(TrainConfig, flat) == run == TrainConfig.from_dict(run.to_dict())
+
+
+def _flat_options(train: str, out: str) -> dict[str, Any]:
+    """A run's options as runs wrote them (config.json, checkpoints) before the options
+    were grouped: one flat dict, in the old key order."""
+    return {
+        "train": [train], "out": out, "val": [], "preset": "motioncnn", "layers": None,
+        "params": [], "selection": "tracks_to_predict", "limit": None, "version": None,
+        "input_format": "auto", "skip_bad_records": False, "scene_limits": [],
+        "shuffle_window": 4, "backbone": "test_resnet", "pretrained": False,
+        "weights": None, "n_modes": 6, "batch_size": 8, "lr": 1e-3, "weight_decay": 1e-2,
+        "t0": 11350, "t_mult": 1, "eta_min": 1e-5, "steps": 2, "epochs": None,
+        "val_every": 0, "val_limit": None, "val_batch_size": None, "train_fraction": None,
+        "checkpoint_every": 4, "log_every": 1, "workers": 0, "transport": "auto",
+        "seed": 3, "device": "cpu", "amp": None, "channels_last": None, "compile": False,
+        "loss_normalize": "none", "transpose_hw": True, "mirror_p": 0.5,
+        "aug_rotate": 0.0, "aug_shift": 0.0, "grad_clip": None, "tensorboard": False,
+        "progress": False,
+    }  # fmt: skip
+
+
+def test_runs_written_with_flat_options_load_predict_and_resume(
+    config, small_store: str, tmp_path: Path
+) -> None:
+    out = tmp_path / "run"
+    Trainer(config(out, steps=2, transpose_hw=True)).fit()
+    flat = _flat_options(small_store, str(out))
+    # the run as an older version wrote it: flat options in last.pt and config.json
+    ckpt = torch.load(out / "last.pt", weights_only=True)
+    torch.save({**ckpt, "config": flat}, out / "last.pt")
+    doc = json.loads((out / "config.json").read_text())
+    (out / "config.json").write_text(json.dumps({**doc, "options": flat}))
+
+    model, options = load_model(out / "last.pt")
+    assert model.config["backbone"] == "test_resnet" and not model.training
+    assert options.model.transpose_hw is True and options.data.preset == "motioncnn"
+    assert options.data.train == [small_store] and options.optim.batch_size == 8
+    check_resume(flat, options)
+    with pytest.raises(ValueError, match=r"lr: 0\.001 -> 0\.5"):
+        check_resume(flat, from_values(TrainConfig, {"lr": 0.5}, base=options))
+
+    preds = tmp_path / "preds.npz"
+    args = ["predict", "--store", small_store, "--checkpoint", str(out / "last.pt")]
+    result = _runner().invoke(main, [*args, "-o", str(preds), "--device", "cpu"])
+    assert result.exit_code == 0, result.output
+    result = _runner().invoke(main, ["train", "--out", str(out), "--resume", "--steps", "3"])
+    assert result.exit_code == 0, result.output
+    assert load_checkpoint(out / "last.pt")["step"] == 3
+    saved = json.loads((out / "config.json").read_text())["options"]
+    assert saved["model"]["transpose_hw"] is True and saved["schedule"]["steps"] == 3
+
+
 def test_every_command_that_writes_takes_o_out() -> None:
     """One output convention: -o/--out, named ``out``, on every motioncnn command that
     writes a file or directory (train's run directory included)."""
@@ -499,7 +586,7 @@ def test_the_library_does_not_import_the_command_line() -> None:
     proc = subprocess.run(
         [sys.executable, "-m", "motioncnn_model.train"],
         cwd=REPO,
-        env={**os.environ, "PYTHONPATH": str(REPO)},
+        env={**os.environ, "PYTHONPATH": repo_pythonpath()},
         capture_output=True,
         text=True,
         timeout=120,
