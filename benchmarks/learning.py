@@ -231,7 +231,8 @@ def _anneal(trainer: Any, steps_left: int) -> None:
     """One cosine from the base learning rate to ``eta_min`` over ``steps_left`` steps."""
     from motioncnn_model.train import build_scheduler
 
-    cfg = dataclasses.replace(trainer.config, t0=max(1, steps_left + 1))
+    schedule = dataclasses.replace(trainer.config.schedule, t0=max(1, steps_left + 1))
+    cfg = dataclasses.replace(trainer.config, schedule=schedule)
     trainer.scheduler = build_scheduler(trainer.optimizer, cfg)
 
 
