@@ -135,6 +135,7 @@ class _OutOfMemoryAbove:
             raise torch.cuda.OutOfMemoryError("CUDA out of memory. Tried to allocate 2.00 GiB")
 
 
+@pytest.mark.slow
 def test_gpu_check_finds_the_largest_batch_by_doubling_until_out_of_memory(
     tmp_path: Path,
 ) -> None:

@@ -127,18 +127,35 @@ print(json.dumps(found))
 """
 
 
+@pytest.fixture(scope="module")
+def fresh_imports() -> dict[tuple[str, ...], dict[str, str]]:
+    """For each rule's modules: what importing them in a fresh interpreter loads of every
+    rule's forbidden prefixes (loaded module -> the first module whose import loaded it).
+    One interpreter per distinct module list, all started at once."""
+    watched = sorted({p for _, forbidden, _ in RULES for p in forbidden})
+    lists = {tuple(n for n in who() if not n.endswith("__main__")) for who, _, _ in RULES}
+    procs = {
+        names: subprocess.Popen(
+            [sys.executable, "-c", _PROBE, json.dumps(list(names)), json.dumps(watched)],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            cwd=REPO,
+        )
+        for names in lists
+    }
+    out = {}
+    for names, proc in procs.items():
+        stdout, stderr = proc.communicate(timeout=300)
+        assert proc.returncode == 0, stderr[-3000:]
+        out[names] = json.loads(stdout.splitlines()[-1])
+    return out
+
+
 @pytest.mark.parametrize(("who", "forbidden", "why"), RULES, ids=RULE_IDS)
-def test_import_rules_in_a_fresh_interpreter(who, forbidden, why) -> None:
-    names = [n for n in who() if not n.endswith("__main__")]
-    proc = subprocess.run(
-        [sys.executable, "-c", _PROBE, json.dumps(names), json.dumps(forbidden)],
-        capture_output=True,
-        text=True,
-        cwd=REPO,
-        timeout=300,
-    )
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    offending = json.loads(proc.stdout.splitlines()[-1])
+def test_import_rules_in_a_fresh_interpreter(who, forbidden, why, fresh_imports) -> None:
+    loaded = fresh_imports[tuple(n for n in who() if not n.endswith("__main__"))]
+    offending = {m: by for m, by in loaded.items() if _matches(m, forbidden)}
     assert not offending, f"{why}: loaded (by) {offending}"
 
 

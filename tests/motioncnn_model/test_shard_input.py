@@ -452,6 +452,7 @@ def test_bad_record_fails_or_is_counted_as_convert_does(
     assert_identical(out, samples)
 
 
+@pytest.mark.slow
 def test_a_failing_worker_stops_the_run_with_its_message(good_shards: list[str]) -> None:
     ds = ShardDataset.open(good_shards, ConvertOptions(spec=get_preset("motioncnn")))
     shard = good_shards[1]

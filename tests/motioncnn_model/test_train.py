@@ -568,30 +568,17 @@ def test_every_command_that_writes_takes_o_out() -> None:
     assert writers == {"train", "predict", "evaluate", "submit", "visualize"}
 
 
-def test_the_library_does_not_import_the_command_line() -> None:
-    """Imports flow one way: rasterkit_cli -> motioncnn_model, never back."""
-    import ast
+def test_the_old_entry_point_says_where_training_went() -> None:
+    """``python -m motioncnn_model.train`` fails with a pointer to ``motioncnn train``
+    instead of silently doing nothing (that imports flow one way, never from the library
+    back to the command line, is tests/test_structure.py's rule)."""
+    import runpy
 
-    package = REPO / "motioncnn_model"
-    for path in sorted(package.glob("*.py")):
-        for node in ast.walk(ast.parse(path.read_text())):
-            if isinstance(node, ast.Import):
-                names = [a.name for a in node.names]
-            elif isinstance(node, ast.ImportFrom):
-                names = [node.module or ""]
-            else:
-                continue
-            assert not any(n.split(".")[0] == "rasterkit_cli" for n in names), path.name
-    # the old entry point says where training went instead of silently doing nothing
-    proc = subprocess.run(
-        [sys.executable, "-m", "motioncnn_model.train"],
-        cwd=REPO,
-        env={**os.environ, "PYTHONPATH": repo_pythonpath()},
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert proc.returncode == 1 and "motioncnn train" in proc.stderr
+    import motioncnn_model.train
+
+    with pytest.raises(SystemExit) as stop:  # what python -m runs, in this process
+        runpy.run_path(motioncnn_model.train.__file__, run_name="__main__")
+    assert "motioncnn train" in str(stop.value.code)  # sys.exit(text): printed, exit 1
 
 
 def _runner() -> Any:

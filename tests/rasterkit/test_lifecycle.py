@@ -55,6 +55,13 @@ def shards(tmp_path_factory) -> list[str]:
     return write_example_dataset(d, n_shards=N_SHARDS, scenarios_per_shard=RECORDS, seed=3)
 
 
+@pytest.fixture(scope="module")
+def few_shards(tmp_path_factory) -> list[str]:
+    """Two small shards, for the tests that only need a conversion to start."""
+    d = tmp_path_factory.mktemp("womd-few")
+    return write_example_dataset(d, n_shards=2, scenarios_per_shard=2, seed=4)
+
+
 def _options() -> ConvertOptions:
     return ConvertOptions(spec=get_preset("motioncnn"))
 
@@ -164,6 +171,7 @@ def test_kill_minus_nine_of_the_coordinator_alone_ends_its_workers(shards, clean
     assert _leftovers(out) == [] and not Path(lock_path(str(out))).exists()
 
 
+@pytest.mark.slow
 def test_worker_whose_coordinator_is_gone_does_not_commit(shards, tmp_path, monkeypatch):
     out = tmp_path / "orphan.zarr"
     sources = [shards[0]]
@@ -450,6 +458,7 @@ def test_sigint_while_the_forkserver_starts_reaches_the_handler_afterwards():
     ]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("when", ["after a shard", "before finalize", "during finalize"])
 def test_stop_request_in_process_leaves_a_resumable_store(
     when, shards, clean, tmp_path, monkeypatch
@@ -525,18 +534,18 @@ def _one_error_line(result) -> str:
     return lines[0]
 
 
-def test_a_file_in_the_way_of_the_output_is_one_line(shards, tmp_path):
+def test_a_file_in_the_way_of_the_output_is_one_line(few_shards, tmp_path):
     runner = CliRunner()
     blocker = tmp_path / "file"
     blocker.write_text("not a store")
     for output in (blocker, blocker / "out.zarr"):
-        r = runner.invoke(cli, ["convert", shards[0], str(output), "-j", "1", "-q"])
+        r = runner.invoke(cli, ["convert", few_shards[0], str(output), "-j", "1", "-q"])
         line = _one_error_line(r)
         assert f"{blocker} is a file, not a directory" in line and str(output) in line
     assert blocker.read_text() == "not a store"
 
 
-def test_a_read_only_output_directory_is_one_line(shards, tmp_path):
+def test_a_read_only_output_directory_is_one_line(few_shards, tmp_path):
     parent = tmp_path / "ro"
     parent.mkdir()
     parent.chmod(0o555)
@@ -544,14 +553,14 @@ def test_a_read_only_output_directory_is_one_line(shards, tmp_path):
         if os.access(parent, os.W_OK):
             pytest.skip("this user may write into read-only directories (root)")
         out = parent / "out.zarr"
-        r = CliRunner().invoke(cli, ["convert", shards[0], str(out), "-j", "1", "-q"])
+        r = CliRunner().invoke(cli, ["convert", few_shards[0], str(out), "-j", "1", "-q"])
         line = _one_error_line(r)
         assert "permission denied" in line and str(out) in line
     finally:
         parent.chmod(0o755)
 
 
-def test_disk_full_stops_the_run_in_one_line(shards, tmp_path, monkeypatch):
+def test_disk_full_stops_the_run_in_one_line(few_shards, tmp_path, monkeypatch):
     write = LocalLocation.write
     parts_written = []
 
@@ -563,7 +572,7 @@ def test_disk_full_stops_the_run_in_one_line(shards, tmp_path, monkeypatch):
 
     monkeypatch.setattr(LocalLocation, "write", full_disk)
     out = tmp_path / "full.zarr"
-    r = CliRunner().invoke(cli, ["convert", *shards, str(out), "-j", "1", "-q"])
+    r = CliRunner().invoke(cli, ["convert", *few_shards, str(out), "-j", "1", "-q"])
     line = _one_error_line(r)
     assert "no space left on the device" in line and "rerun with --resume" in line
     assert len({k.split("/")[1] for k in parts_written}) == 1  # stopped at the first shard

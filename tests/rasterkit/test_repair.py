@@ -123,6 +123,7 @@ def test_what_is_no_known_defect_stays_a_bad_record(
         convert([shard], str(tmp_path / "b.zarr"), _options())
 
 
+@pytest.mark.slow
 @pytest.mark.real
 def test_failed_shards_end_with_each_reason_and_the_command_that_continues(real_record, tmp_path):
     import subprocess

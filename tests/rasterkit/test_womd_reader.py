@@ -65,6 +65,7 @@ def test_crc32c_check_value() -> None:
 # --------------------------------------------------------------------------- parity with TF
 
 
+@pytest.mark.slow
 @pytest.mark.tf
 @pytest.mark.real
 def test_real_record_same_as_tfrecorddataset(real_record: Path) -> None:
@@ -76,6 +77,7 @@ def test_real_record_same_as_tfrecorddataset(real_record: Path) -> None:
     assert count_records(real_record, check_crc=True) == len(theirs)
 
 
+@pytest.mark.slow  # TensorFlow: its import alone takes about 5 s
 @pytest.mark.tf
 def test_synthetic_shard_same_as_tfrecorddataset(synthetic_shard: Path) -> None:
     ours = list(iter_records(synthetic_shard))
@@ -85,6 +87,7 @@ def test_synthetic_shard_same_as_tfrecorddataset(synthetic_shard: Path) -> None:
     assert count_records(synthetic_shard) == N_SYNTHETIC
 
 
+@pytest.mark.slow  # TensorFlow: its import alone takes about 5 s
 @pytest.mark.tf
 def test_writer_output_readable_by_tf_and_byte_identical(tmp_path: Path) -> None:
     tf = _tf()

@@ -68,6 +68,7 @@ def _assert_same(ours: dict[str, np.ndarray], theirs: dict[str, np.ndarray]) -> 
 # --------------------------------------------------------------------------- TF parity
 
 
+@pytest.mark.slow  # TensorFlow: its import alone takes about 5 s
 @pytest.mark.tf
 @pytest.mark.real
 def test_real_record_parity_with_tf(real_record: Path) -> None:
@@ -79,6 +80,7 @@ def test_real_record_parity_with_tf(real_record: Path) -> None:
     _assert_same(ours, tf_parse_example(raw))
 
 
+@pytest.mark.slow  # TensorFlow: its import alone takes about 5 s
 @pytest.mark.tf
 @pytest.mark.real
 def test_feature_table_matches_real_record(real_record: Path, real_tf) -> None:
@@ -91,6 +93,7 @@ def test_feature_table_matches_real_record(real_record: Path, real_tf) -> None:
         assert values.dtype.kind == {"float": "f", "int64": "i", "bytes": "O"}[spec.kind], name
 
 
+@pytest.mark.slow  # TensorFlow: its import alone takes about 5 s
 @pytest.mark.tf
 def test_synthetic_parity_with_tf(tmp_path: Path) -> None:
     from rasterkit.womd.tf_reader import iter_tf_records, tf_parse_example
@@ -104,6 +107,7 @@ def test_synthetic_parity_with_tf(tmp_path: Path) -> None:
         _assert_same(parse_example(raw), tf_parse_example(raw))
 
 
+@pytest.mark.slow  # TensorFlow: its import alone takes about 5 s
 @pytest.mark.tf
 def test_optional_difficulty_level_default_matches_tf() -> None:
     from rasterkit.womd.tf_reader import tf_parse_example
@@ -114,6 +118,7 @@ def test_optional_difficulty_level_default_matches_tf() -> None:
     assert (ours["state/difficulty_level"] == 0).all()
 
 
+@pytest.mark.slow  # TensorFlow: its import alone takes about 5 s
 @pytest.mark.tf
 def test_tf_scene_equals_our_scene(synthetic_raw: bytes) -> None:
     from rasterkit.womd.tf_reader import tf_parse_scene
@@ -129,6 +134,7 @@ def test_tf_scene_equals_our_scene(synthetic_raw: bytes) -> None:
 # --------------------------------------------------------------------------- scene model
 
 
+@pytest.mark.slow  # TensorFlow: its import alone takes about 5 s
 @pytest.mark.tf
 @pytest.mark.real
 def test_real_scene_against_tf_features(real_record: Path, real_tf) -> None:
