@@ -30,12 +30,13 @@ import sys
 import tempfile
 import time
 import timeit
+import warnings
 from pathlib import Path
 
 from rasterkit.convert import ConvertOptions, convert
 from rasterkit.executors import ProcessExecutor, single_thread_environment
 from rasterkit.presets import get_preset
-from rasterkit.store import open_store
+from rasterkit.store import DuplicateScenarioWarning, open_store
 from rasterkit.womd import encode_example, iter_records, parse_example, write_records, write_shard
 from rasterkit.womd.formats import detect_format, parse_record
 from rasterkit.womd.synthetic_scenario import write_scenario_shard
@@ -64,7 +65,9 @@ def _run(
         scene_limits=HUGE_BOX_LIMITS if name.startswith("1e6m") else [],
     )
     t0 = time.perf_counter()
-    summary = convert([shard], str(out), options, executor=ProcessExecutor(1, preload=PRELOAD))
+    with warnings.catch_warnings():  # the shard repeats one record on purpose
+        warnings.simplefilter("ignore", DuplicateScenarioWarning)
+        summary = convert([shard], str(out), options, executor=ProcessExecutor(1, preload=PRELOAD))
     wall = time.perf_counter() - t0
     (result,) = summary.results
     store = open_store(str(out))
