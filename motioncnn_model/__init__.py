@@ -1,43 +1,25 @@
-"""MotionCNN model package: the model, its training and the WOMD motion metrics.
+"""MotionCNN model package: the model, its training, prediction and the WOMD metrics.
 
-MotionCNN (Konev, Brodt, Sanakoyeu 2021) on rasterkit stores. Importing this package is
-cheap (no torch); the submodules need torch and timm (the ``model`` extra):
+MotionCNN (Konev, Brodt, Sanakoyeu 2021) on rasterkit stores or TFRecord shards.
+Importing this package is cheap (no torch); the submodules need torch and timm (the
+``model`` extra), except the evaluation modules (metrics, evaluate, predictions,
+submission), which need neither. Where to start:
 
-* :mod:`motioncnn_model.model` -- :class:`~motioncnn_model.model.MotionCNN`: a timm
-  backbone (``num_classes=0``, pooled features) and one linear layer to K confidence
-  logits and K x 80 x 2 coordinates (the architecture only: weights are loaded by
-  :mod:`motioncnn_model.checkpoint`).
-* :mod:`motioncnn_model.loss` -- :func:`~motioncnn_model.loss.mixture_nll`, the NLL of a
-  mixture of unit-covariance Gaussians. Default ``normalize="none"``: the authors'
-  unnormalised sum over valid steps (the objective behind the published numbers, and
-  the true likelihood of the model); ``"valid_steps"`` divides by the number of valid
-  steps (see the module doc for the trade-off).
-* :mod:`motioncnn_model.dataset` -- :class:`~motioncnn_model.dataset.SampleDataset`, the
-  dataset interface, and :class:`~motioncnn_model.dataset.StoreDataset` over one or
-  several stores; :mod:`motioncnn_model.shard_dataset` --
-  :class:`~motioncnn_model.shard_dataset.ShardDataset` over TFRecord shards, rasterized
-  in the loader; :func:`motioncnn_model.inputs.open_dataset` opens either from paths.
-* :mod:`motioncnn_model.sampler` -- :class:`~motioncnn_model.sampler.EpochBatchSampler`
-  (seeded, epoch-aware, rank-split, resumable; scene-grouped for shards).
-* :mod:`motioncnn_model.loader` -- :class:`~motioncnn_model.loader.BatchLoader` (uint8
-  to the device, ``/255`` there; compressed chunks from the workers, or rasters drawn
-  there: :mod:`motioncnn_model.transport`); :mod:`motioncnn_model.augment` -- the
-  per-sample seeded draws and the frame augmentation of shard input.
-* :mod:`motioncnn_model.config` -- :class:`~motioncnn_model.config.TrainConfig`, every
-  training option declared once (help, default, whether a resume may change it) in
-  frozen groups (data, model, optim, schedule, loop, augment, runtime), the paper's
-  recipe :data:`~motioncnn_model.config.PAPER_RECIPE`, and the resume rules.
-* :mod:`motioncnn_model.train` -- the paper's recipe as a resumable
-  :class:`~motioncnn_model.train.Trainer` (``motioncnn train``); its step loop is
-  :mod:`motioncnn_model.train_loop`, its records :mod:`motioncnn_model.run_log`, its
-  validation pass :mod:`motioncnn_model.validation`.
-* :mod:`motioncnn_model.distributed` -- torchrun's process group and the collectives of
-  a DDP run.
-* :mod:`motioncnn_model.checkpoint` -- atomic checkpoints, RNG state, and weights into a
-  model: ``load_model`` (a checkpoint), ``load_weights`` (a weights file, timm's).
-* :mod:`motioncnn_model.predict` -- per-sample predictions in the agent and world frames
-  (``motioncnn predict``).
-* :mod:`motioncnn_model.metrics` -- the Waymo motion metrics (numpy).
+* the model and its loss: :mod:`~motioncnn_model.model` (the architecture only),
+  :mod:`~motioncnn_model.loss`; weights and checkpoints: :mod:`~motioncnn_model.checkpoint`;
+* the data: :func:`motioncnn_model.inputs.open_dataset` (a
+  :class:`~motioncnn_model.dataset.StoreDataset` or a
+  :class:`~motioncnn_model.shard_dataset.ShardDataset`), :mod:`~motioncnn_model.sampler`,
+  :mod:`~motioncnn_model.loader`;
+* training: :class:`~motioncnn_model.config.TrainConfig` (frozen option groups,
+  :data:`~motioncnn_model.config.PAPER_RECIPE`) and :class:`~motioncnn_model.train.Trainer`;
+* prediction and evaluation: :mod:`~motioncnn_model.predict`,
+  :mod:`~motioncnn_model.predictions` (the predictions file),
+  :mod:`~motioncnn_model.evaluate`, :mod:`~motioncnn_model.metrics`,
+  :mod:`~motioncnn_model.submission`.
+
+Specification: docs/model.md (training, the loss, the loader, predict, submit) and
+docs/metrics.md (the metrics).
 """
 
 from __future__ import annotations

@@ -63,10 +63,13 @@ def _matches(name: str, prefixes: tuple[str, ...]) -> bool:
 
 
 def evaluation_modules() -> list[str]:
-    """The evaluation modules: metrics (and any metrics_* helpers), evaluate, submission."""
+    """The evaluation modules: metrics (and any metrics_* helpers), evaluate, predictions,
+    submission."""
     names = modules("motioncnn_model")
     return sorted(
-        n for n in names if n.rpartition(".")[2].startswith(("metrics", "evaluate", "submission"))
+        n
+        for n in names
+        if n.rpartition(".")[2].startswith(("metrics", "evaluate", "predictions", "submission"))
     )
 
 
