@@ -6,7 +6,8 @@
   Each rule is checked twice: in the source (every ``import`` statement, including the
   ones inside functions) and in a fresh interpreter (what importing really pulls in).
 * The module graph: no import cycle (lazy imports included), no private name imported
-  from another module, no module over :data:`MAX_MODULE_LINES` lines.
+  from another module, no module over :data:`MAX_MODULE_LINES` lines; the first two
+  also in a fresh interpreter that imports every module and watches each import.
 * Packaging: every package folder is listed in ``pyproject.toml``.
 """
 
@@ -342,3 +343,65 @@ def test_the_readme_layout_table_matches_the_files() -> None:
         if p.name not in ("__init__.py", "__main__.py")
     }
     assert sorted(every - named) == [], "modules the README's layout table does not name"
+
+
+_IMPORT_WATCH = """
+import builtins, importlib, importlib.util, json, sys
+PROJECT = ("rasterkit", "motioncnn_model", "rasterkit_cli")
+cycles, private = set(), set()
+real_import = builtins.__import__
+
+
+def ours(name):
+    return name.split(".")[0] in PROJECT
+
+
+def initializing(name):
+    spec = getattr(sys.modules.get(name), "__spec__", None)
+    return bool(getattr(spec, "_initializing", False))
+
+
+def is_submodule(package, item):
+    if not hasattr(sys.modules.get(package), "__path__"):
+        return False
+    return importlib.util.find_spec(f"{package}.{item}") is not None
+
+
+def watch(name, globals=None, locals=None, fromlist=(), level=0):
+    importer = (globals or {}).get("__name__", "")
+    target = name
+    if level:
+        target = importlib.util.resolve_name("." * level + name, globals.get("__package__"))
+    if ours(importer) and ours(target):
+        # importing a module that is still being executed, other than a package from
+        # inside itself, closes a loop
+        if initializing(target) and not importer.startswith(target + "."):
+            cycles.add((importer, target))
+        for item in fromlist or ():
+            if item.startswith("_") and not item.startswith("__"):
+                if not is_submodule(target, item):
+                    private.add(f"{importer}: from {target} import {item}")
+    return real_import(name, globals, locals, fromlist, level)
+
+
+builtins.__import__ = watch
+for name in json.loads(sys.argv[1]):
+    importlib.import_module(name)
+print(json.dumps({"cycles": sorted(map(list, cycles)), "private": sorted(private)}))
+"""
+
+
+def test_no_cycle_or_private_import_in_a_fresh_interpreter() -> None:
+    """What importing every module really does, in a fresh interpreter: no module
+    imports one that is still being executed (a cycle), none imports a private name."""
+    names = sorted(n for n in project_modules() if not n.endswith("__main__"))
+    proc = subprocess.run(
+        [sys.executable, "-c", _IMPORT_WATCH, json.dumps(names)],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    found = json.loads(proc.stdout.splitlines()[-1])
+    assert found == {"cycles": [], "private": []}
