@@ -14,12 +14,14 @@
 from __future__ import annotations
 
 import ast
+import functools
 import json
 import re
 import subprocess
 import sys
 from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 import pytest
 import tomllib
@@ -42,11 +44,18 @@ def modules(package: str) -> dict[str, Path]:
     return out
 
 
+@functools.cache
+def import_nodes(path: Path) -> tuple[ast.Import | ast.ImportFrom, ...]:
+    """Every ``import`` statement of ``path``, anywhere in it (parsed once)."""
+    tree = ast.parse(path.read_text())
+    return tuple(n for n in ast.walk(tree) if isinstance(n, (ast.Import, ast.ImportFrom)))
+
+
 def imported_names(path: Path, module: str) -> set[str]:
     """Absolute names of every module ``path`` imports anywhere (relative ones resolved)."""
     names = set()
     package = module if path.name == "__init__.py" else module.rpartition(".")[0]
-    for node in ast.walk(ast.parse(path.read_text())):
+    for node in import_nodes(path):
         if isinstance(node, ast.Import):
             names.update(alias.name for alias in node.names)
         elif isinstance(node, ast.ImportFrom):
@@ -131,34 +140,52 @@ print(json.dumps(found))
 """
 
 
+def _rule_modules(who: Any) -> tuple[str, ...]:
+    return tuple(n for n in who() if not n.endswith("__main__"))
+
+
 @pytest.fixture(scope="module")
-def fresh_imports() -> dict[tuple[str, ...], dict[str, str]]:
-    """For each rule's modules: what importing them in a fresh interpreter loads of every
-    rule's forbidden prefixes (loaded module -> the first module whose import loaded it).
-    One interpreter per distinct module list, all started at once."""
+def fresh() -> dict[tuple[str, ...], subprocess.CompletedProcess]:
+    """Every fresh interpreter these tests need, all started at once and awaited: one
+    import probe per distinct module list of :data:`RULES` (what importing them loads of
+    every rule's forbidden prefixes), the import watch over every module, and each
+    console script's ``--help``."""
     watched = sorted({p for _, forbidden, _ in RULES for p in forbidden})
-    lists = {tuple(n for n in who() if not n.endswith("__main__")) for who, _, _ in RULES}
+    commands = {
+        ("rule", *names): ["-c", _PROBE, json.dumps(list(names)), json.dumps(watched)]
+        for names in {_rule_modules(who) for who, _, _ in RULES}
+    }
+    every = sorted(n for n in project_modules() if not n.endswith("__main__"))
+    commands[("watch",)] = ["-c", _IMPORT_WATCH, json.dumps(every)]
+    scripts = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["scripts"]
+    for name, target in scripts.items():
+        module, _, attr = target.partition(":")
+        commands[("script", name)] = ["-c", f"import {module} as m; m.{attr}(['--help'])"]
     procs = {
-        names: subprocess.Popen(
-            [sys.executable, "-c", _PROBE, json.dumps(list(names)), json.dumps(watched)],
+        key: subprocess.Popen(
+            [sys.executable, *args],
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
             cwd=REPO,
         )
-        for names in lists
+        for key, args in commands.items()
     }
-    out = {}
-    for names, proc in procs.items():
+    done = {}
+    for key, proc in procs.items():
         stdout, stderr = proc.communicate(timeout=300)
-        assert proc.returncode == 0, stderr[-3000:]
-        out[names] = json.loads(stdout.splitlines()[-1])
-    return out
+        done[key] = subprocess.CompletedProcess(proc.args, proc.returncode, stdout, stderr)
+    return done
+
+
+def _last_json(proc: subprocess.CompletedProcess) -> Any:
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return json.loads(proc.stdout.splitlines()[-1])
 
 
 @pytest.mark.parametrize(("who", "forbidden", "why"), RULES, ids=RULE_IDS)
-def test_import_rules_in_a_fresh_interpreter(who, forbidden, why, fresh_imports) -> None:
-    loaded = fresh_imports[tuple(n for n in who() if not n.endswith("__main__"))]
+def test_import_rules_in_a_fresh_interpreter(who, forbidden, why, fresh) -> None:
+    loaded = _last_json(fresh[("rule", *_rule_modules(who))])
     offending = {m: by for m, by in loaded.items() if _matches(m, forbidden)}
     assert not offending, f"{why}: loaded (by) {offending}"
 
@@ -184,16 +211,11 @@ def test_pyproject_lists_every_package() -> None:
     assert mapped == {"rasterkit_cli": REPO / "cli"}
 
 
-def test_console_scripts_resolve() -> None:
+def test_console_scripts_resolve(fresh) -> None:
     scripts = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["scripts"]
-    for name, target in scripts.items():
-        module, _, attr = target.partition(":")
-        proc = subprocess.run(
-            [sys.executable, "-c", f"import {module} as m; m.{attr}(['--help'])"],
-            capture_output=True,
-            text=True,
-            timeout=120,
-        )
+    assert scripts
+    for name in scripts:
+        proc = fresh[("script", name)]
         assert proc.returncode == 0 and "Usage:" in proc.stdout, (name, proc.stderr[-2000:])
 
 
@@ -213,7 +235,7 @@ def _imports(path: Path, module: str, known: Mapping[str, Path]) -> list[tuple[s
     anywhere in the file; ``from P import m`` of a submodule ``m`` counts as ``P.m``."""
     out = []
     package = module if path.name == "__init__.py" else module.rpartition(".")[0]
-    for node in ast.walk(ast.parse(path.read_text())):
+    for node in import_nodes(path):
         if isinstance(node, ast.Import):
             out += [(a.name, "") for a in node.names if a.name in known]
         elif isinstance(node, ast.ImportFrom):
@@ -391,17 +413,7 @@ print(json.dumps({"cycles": sorted(map(list, cycles)), "private": sorted(private
 """
 
 
-def test_no_cycle_or_private_import_in_a_fresh_interpreter() -> None:
+def test_no_cycle_or_private_import_in_a_fresh_interpreter(fresh) -> None:
     """What importing every module really does, in a fresh interpreter: no module
     imports one that is still being executed (a cycle), none imports a private name."""
-    names = sorted(n for n in project_modules() if not n.endswith("__main__"))
-    proc = subprocess.run(
-        [sys.executable, "-c", _IMPORT_WATCH, json.dumps(names)],
-        capture_output=True,
-        text=True,
-        cwd=REPO,
-        timeout=300,
-    )
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    found = json.loads(proc.stdout.splitlines()[-1])
-    assert found == {"cycles": [], "private": []}
+    assert _last_json(fresh[("watch",)]) == {"cycles": [], "private": []}

@@ -252,6 +252,7 @@ def test_index_is_cached_and_follows_the_shard(
     assert calls[-1] == shard and len(calls) == 5  # the touched shard only
 
 
+@pytest.mark.slow
 def test_index_can_be_made_in_parallel(small_store: str, tmp_path: Path) -> None:
     options = options_of(small_store)
     serial = open_shards(shards_of(small_store), options, cache_dir=tmp_path / "a")

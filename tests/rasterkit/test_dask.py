@@ -331,6 +331,7 @@ def test_addresses_are_checked():
         DaskExecutor("tcp://h:1", scheduler_file="s.json")
 
 
+@pytest.mark.slow
 @needs_dask
 def test_an_absent_scheduler_is_one_line_and_leaves_no_output(tmp_path):
     """A scheduler that does not answer, or a scheduler file that never appears: one
