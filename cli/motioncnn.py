@@ -30,6 +30,7 @@ from rasterkit_cli.motioncnn_evaluate import evaluate_command
 from rasterkit_cli.motioncnn_inputs import (
     checkpoint_shard_options,
     convert_options,
+    read_inputs,
 )
 from rasterkit_cli.motioncnn_submit import submit_command
 from rasterkit_cli.motioncnn_visualize import visualize_command
@@ -212,18 +213,19 @@ def predict(
     from motioncnn_model.predict import predict as run_predict
     from motioncnn_model.predictions import save_predictions
 
+    inputs = read_inputs(stores)
     try:
         dev = resolve_device(device)
         model, config = load_model(checkpoint, dev)
         preds = run_predict(
             model,
-            list(stores),
+            inputs,
             batch_size,
             dev,
             num_workers=workers,
             amp=amp,
             transpose_hw=config.model.transpose_hw,
-            shard_options=convert_options(ctx, read_options, stores, config),
+            shard_options=convert_options(ctx, read_options, inputs, config),
         )
         save_predictions(preds, out)
     except _expected_errors() as exc:

@@ -19,6 +19,7 @@ from rasterkit_cli.motioncnn_inputs import (
     load_predictions,
     open_inputs,
     predictions_option,
+    read_inputs,
     store_option,
 )
 from rasterkit_cli.options import device_option, out_option
@@ -68,9 +69,8 @@ def evaluate_command(
     if (predictions_path is None) == (checkpoint is None):
         raise click.UsageError("give exactly one of --predictions and --checkpoint")
     loaded = load_checkpoint_model(checkpoint, device)
-    store = open_inputs(
-        store_path, convert_options(ctx, read_options, store_path, loaded and loaded[1])
-    )
+    inputs = read_inputs(store_path)
+    store = open_inputs(inputs, convert_options(ctx, read_options, inputs, loaded and loaded[1]))
     preds = load_predictions(store, predictions_path, loaded)
     try:
         acc = evaluation(store, preds, batch_scenarios=batch_scenarios)

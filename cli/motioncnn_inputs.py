@@ -18,6 +18,7 @@ import click
 
 from motioncnn_model.config import DataConfig, TrainConfig
 from motioncnn_model.predictions import Predictions
+from rasterkit.inputs import Inputs
 from rasterkit.options import declared_options
 from rasterkit.reading import ConvertOptions
 from rasterkit.sample_index import SampleSource
@@ -31,6 +32,7 @@ __all__ = [
     "load_predictions",
     "open_inputs",
     "predictions_option",
+    "read_inputs",
     "shard_options",
     "store_option",
 ]
@@ -83,27 +85,33 @@ checkpoint_shard_options: Callable[[F], F] = config_options(
 )
 
 
+def read_inputs(paths: Sequence[str]) -> Inputs:
+    """``--store``'s paths sorted out once (:func:`rasterkit.inputs.classify_inputs`):
+    stores or TFRecord shards; a usage error for a mix."""
+    from rasterkit.inputs import classify_inputs
+
+    try:
+        return classify_inputs(list(paths))
+    except ValueError as exc:
+        raise click.UsageError(str(exc)) from None
+
+
 def convert_options(
     ctx: click.Context,
     values: Mapping[str, Any],
-    paths: Sequence[str],
+    inputs: Inputs,
     trained: TrainConfig | None = None,
 ) -> ConvertOptions | None:
-    """The conversion options of :func:`shard_options`' values for reading ``paths``;
-    None where they are stores (which carry their own spec: giving these options then
-    is a usage error). The spec options not given on the command line are taken from
-    ``trained`` (a checkpoint's run options) where it has them, so that shards are drawn
-    as the model was trained."""
+    """The conversion options of :func:`shard_options`' values for reading ``inputs``
+    (:func:`read_inputs`); None where they are stores (which carry their own spec:
+    giving these options then is a usage error). The spec options not given on the
+    command line are taken from ``trained`` (a checkpoint's run options) where it has
+    them, so that shards are drawn as the model was trained."""
     from rasterkit.errors import LayerError
-    from rasterkit.inputs import classify_inputs
     from rasterkit.presets import ParamSyntaxError
 
     given = given_on_command_line(ctx, READ_FIELDS)
-    try:
-        stores = classify_inputs(paths).stores
-    except ValueError as exc:
-        raise click.UsageError(str(exc)) from None
-    if stores:
+    if inputs.stores:
         if given:
             flags = {d.name: d.long_flag for d in declared_options(TrainConfig)}
             named = [flags[k] for k in READ_FIELDS if k in given]
@@ -117,7 +125,7 @@ def convert_options(
         if trained is not None and k not in given and getattr(trained.data, k) is not None:
             read[k] = getattr(trained.data, k)
     try:
-        return DataConfig(train=list(paths), **read).convert_options()
+        return DataConfig(train=list(inputs.items), **read).convert_options()
     except ParamSyntaxError as exc:
         raise click.BadParameter(str(exc), param_hint="--param") from None
     except LayerError as exc:
@@ -137,16 +145,18 @@ def predictions_option(required: bool = True) -> Callable[[F], F]:
     )
 
 
-def open_inputs(paths: tuple[str, ...], options: ConvertOptions | None = None) -> SampleSource:
-    """The store at ``paths`` (exactly one), or the samples of the TFRecord shards they
-    name, read with ``options`` (:func:`rasterkit.inputs.open_samples`): what
-    reads like a store. A click error if they do not open."""
+def open_inputs(inputs: Inputs, options: ConvertOptions | None = None) -> SampleSource:
+    """The store of ``inputs`` (:func:`read_inputs`; exactly one), or the samples of the
+    TFRecord shards they name, read with ``options``
+    (:func:`rasterkit.inputs.open_samples`): what reads like a store. A click error if
+    they do not open."""
     from rasterkit.inputs import open_samples
 
     try:
-        samples = open_samples(list(paths), options)
+        samples = open_samples(inputs, options)
     except Exception as exc:
-        raise click.ClickException(f"cannot open {', '.join(paths)}: {exc}") from exc
+        shown = ", ".join(map(str, inputs.items))
+        raise click.ClickException(f"cannot open {shown}: {exc}") from exc
     if hasattr(samples, "summary_lines"):
         for line in samples.summary_lines():
             click.echo(line, err=True)

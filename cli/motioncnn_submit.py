@@ -15,6 +15,7 @@ from rasterkit_cli.motioncnn_inputs import (
     load_predictions,
     open_inputs,
     predictions_option,
+    read_inputs,
     shard_options,
     store_option,
 )
@@ -127,7 +128,8 @@ def submit_command(
     from motioncnn_model.evaluate import plan_evaluation
     from motioncnn_model.submission import build_submission, write_submission
 
-    store = open_inputs(store_path, convert_options(ctx, read_options, store_path))
+    inputs = read_inputs(store_path)
+    store = open_inputs(inputs, convert_options(ctx, read_options, inputs))
     preds = load_predictions(store, predictions_path)
     if not allow_partial:
         try:

@@ -13,6 +13,7 @@ from rasterkit_cli.motioncnn_inputs import (
     load_predictions,
     open_inputs,
     predictions_option,
+    read_inputs,
     shard_options,
     store_option,
 )
@@ -69,7 +70,8 @@ def visualize_command(
     the legend) and the ground truth, to a PNG."""
     from motioncnn_model.visualize import render_predictions
 
-    store = open_inputs(store_path, convert_options(ctx, read_options, store_path))
+    inputs = read_inputs(store_path)
+    store = open_inputs(inputs, convert_options(ctx, read_options, inputs))
     preds = load_predictions(store, predictions_path)
     try:
         path = render_predictions(

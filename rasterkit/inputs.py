@@ -71,15 +71,16 @@ def classify_inputs(inputs: Any) -> Inputs:
 
 
 def open_samples(
-    inputs: str | os.PathLike[str] | Sequence[str | os.PathLike[str]],
+    inputs: str | os.PathLike[str] | Sequence[str | os.PathLike[str]] | Inputs,
     options: ConvertOptions | None = None,
     **shard_kwargs: Any,
 ) -> SampleSource:
     """One store (:func:`rasterkit.store.open_store`) or the TFRecord shards of
     ``inputs`` (:func:`rasterkit.shard_samples.open_shards` with ``options`` and
-    ``shard_kwargs``), whichever they are (:func:`classify_inputs`). Several stores, or
-    stores mixed with shards, are a ValueError."""
-    found = classify_inputs(inputs)
+    ``shard_kwargs``), whichever they are (:func:`classify_inputs`, unless ``inputs``
+    is its answer already). Several stores, or stores mixed with shards, are a
+    ValueError."""
+    found = inputs if isinstance(inputs, Inputs) else classify_inputs(inputs)
     if not found.stores:
         from rasterkit.shard_samples import open_shards
 

@@ -8,8 +8,16 @@ primitives (:mod:`rasterkit.womd._wire_kernels`; its docstring says why).
 
 from __future__ import annotations
 
-__all__ = ["FIXED32", "FIXED64", "LENGTH_DELIMITED", "VARINT", "WireError"]
-__all__ += ["read_field", "read_fields", "read_varint"]
+__all__ = [
+    "FIXED32",
+    "FIXED64",
+    "LENGTH_DELIMITED",
+    "VARINT",
+    "WireError",
+    "read_field",
+    "read_fields",
+    "read_varint",
+]
 
 #: Wire types (groups, 3 and 4, never occur in WOMD records and are not read).
 VARINT, FIXED64, LENGTH_DELIMITED, FIXED32 = 0, 1, 2, 5
